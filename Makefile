@@ -1,0 +1,29 @@
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+
+.PHONY: demo test lint bench clean
+
+$(BIN)/stochmpc: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e .
+	@touch $@
+
+$(VENV)/.test-extras: $(BIN)/stochmpc
+	$(BIN)/pip install --quiet -e '.[test]'
+	@touch $@
+
+demo: $(BIN)/stochmpc
+	$(BIN)/stochmpc reproduce --quick --out out/report
+	@echo "open out/report/report.html (or out/report/report.md)"
+
+test: $(VENV)/.test-extras
+	$(BIN)/ruff check src tests
+	$(BIN)/pytest -q -n 2
+
+bench: $(BIN)/stochmpc
+	$(BIN)/stochmpc bench --json out/bench.json
+
+clean:
+	rm -rf $(VENV) out build *.egg-info src/*.egg-info

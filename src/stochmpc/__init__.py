@@ -1,0 +1,35 @@
+"""stochmpc: stochastic MPC of linear systems with additive, possibly unbounded noise and chance constraints.
+
+The flat public API follows the thesis' layers: model and noise, the Chapter 2 toolkit
+(:mod:`stochmpc.chance`), sets, the Chapter 3 offline design, online controllers, simulation
+and Monte Carlo, cases, and the CLI/report.
+"""
+
+from .cases import BUILTIN, Case, builtin_case, load_case_file, resolve_case
+from .cases.runner import compare_case, run_case
+from .constraints import ChanceConstraint, box_constraints
+from .control import FixedGainPSMPC, InfeasibleStart, OptimisedGainPSMPC, StepInfo, make_psmpc_controller
+from .design import PSMPCDesign, design_psmpc
+from .model import LinearSystem, lqr_gain
+from .noise import (
+    EmpiricalNoise,
+    GaussianNoise,
+    StudentTNoise,
+    TriangularNoise,
+    TruncatedGaussianNoise,
+    UniformNoise,
+    make_noise,
+)
+from .sets import Polytope, maximal_positive_invariant, mrpi_outer_approximation
+from .sim import Scenario, monte_carlo, simulate
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "LinearSystem", "lqr_gain", "make_noise", "GaussianNoise", "TruncatedGaussianNoise", "UniformNoise",
+    "TriangularNoise", "StudentTNoise", "EmpiricalNoise", "ChanceConstraint", "box_constraints",
+    "Polytope", "maximal_positive_invariant", "mrpi_outer_approximation",
+    "PSMPCDesign", "design_psmpc", "FixedGainPSMPC", "OptimisedGainPSMPC", "make_psmpc_controller",
+    "StepInfo", "InfeasibleStart", "Scenario", "simulate", "monte_carlo",
+    "Case", "builtin_case", "load_case_file", "resolve_case", "BUILTIN", "run_case", "compare_case",
+]

@@ -1,0 +1,39 @@
+"""Cases: TOML case files, the built-in cases of the thesis, and the method registry."""
+
+from __future__ import annotations
+
+from importlib import resources
+
+from .._checks import InputError
+from .methods import METHODS, Method, get_method
+from .spec import Case, ControllerSpec, SimulationSpec, case_from_dict, load_case_file
+
+BUILTIN = ("double-integrator", "academic")
+
+
+def builtin_case(name: str) -> Case:
+    """One of the thesis' cases by name."""
+    if name not in BUILTIN:
+        raise InputError("case", f"unknown case {name!r}; built-in cases: {', '.join(BUILTIN)} (or a .toml path)")
+    text = resources.files(__package__).joinpath("builtin", f"{name}.toml").read_text()
+    import sys
+
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
+    return case_from_dict(tomllib.loads(text), default_name=name)
+
+
+def resolve_case(name_or_path: str) -> Case:
+    """A built-in case name or a path to a TOML case file."""
+    if name_or_path in BUILTIN:
+        return builtin_case(name_or_path)
+    if name_or_path.endswith(".toml"):
+        return load_case_file(name_or_path)
+    raise InputError("CASE", f"unknown case {name_or_path!r}; built-in cases: {', '.join(BUILTIN)}, or a path "
+                     "to a .toml case file")
+
+
+__all__ = ["Case", "ControllerSpec", "SimulationSpec", "case_from_dict", "load_case_file", "builtin_case",
+           "resolve_case", "BUILTIN", "METHODS", "Method", "get_method"]

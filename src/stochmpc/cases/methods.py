@@ -1,0 +1,69 @@
+"""Registry of controller methods: name -> thesis section, assumptions, and how to build one from a case."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+from typing import Callable
+
+from .._checks import InputError
+from ..control.psmpc import FixedGainPSMPC, OptimisedGainPSMPC
+from ..design.psmpc import PSMPCDesign, design_psmpc
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    section: str
+    assumptions: str
+    build: Callable   # (case) -> (design, picklable controller factory)
+    family: str = "psmpc"
+
+
+# map design-level argument names to case-file fields
+_FIELDS = {"B": "system.B", "Q": "controller.Q", "R": "controller.R", "N": "controller.horizon",
+           "tightening": "controller.tightening", "epsilon": "controller.epsilon",
+           "terminal_noise_scale": "controller.terminal_noise_scale", "K": "controller",
+           "constraints": "constraints", "noise.cov": "noise.cov", "terminal_set": "constraints"}
+
+
+def _design_from_case(case, variant: str) -> PSMPCDesign:
+    c = case.controller
+    try:
+        return design_psmpc(case.system, case.noise, list(case.constraints), c.Q, c.R, c.horizon,
+                            variant=variant, tightening=c.tightening, epsilon=c.epsilon,
+                            terminal_noise_scale=c.terminal_noise_scale)
+    except InputError as err:
+        where = err.where
+        if where.startswith("constraints[") and "]" in where:
+            i = int(where[len("constraints["):where.index("]")])
+            where = f"constraints[{case.constraint_source[i]}]{where[where.index(']') + 1:]}"
+        raise InputError(_FIELDS.get(where, where), err.what) from None
+
+
+def _build_fixed(case):
+    design = _design_from_case(case, "fixed")
+    return design, partial(FixedGainPSMPC, design, case.simulation.constraints_from)
+
+
+def _build_optimised(case):
+    design = _design_from_case(case, "optimised")
+    return design, partial(OptimisedGainPSMPC, design, case.simulation.constraints_from)
+
+
+METHODS: dict[str, Method] = {
+    "psmpc": Method("psmpc", "Ch. 3",
+                    "state feedback; additive white noise with known covariance, any support; gains optimised "
+                    "on-line (LMIs (3.30)-(3.36)), linearised tightening (3.10)/(3.13); gaussian or cantelli",
+                    _build_optimised),
+    "psmpc-fixed": Method("psmpc-fixed", "Ch. 3 Remark 2, §4.1.4",
+                          "state feedback; additive white noise with known covariance, any support; K_t = K_bar, "
+                          "exact tightening (3.9)/(3.12); gaussian, cantelli or quantile (2.22)",
+                          _build_fixed),
+}
+
+
+def get_method(name: str, where: str = "method") -> Method:
+    if name not in METHODS:
+        raise InputError(where, f"unknown method {name!r}; one of {', '.join(METHODS)}")
+    return METHODS[name]

@@ -1,0 +1,244 @@
+"""Case files (TOML): a plant, its noise, chance constraints, a controller and a simulation.
+
+Every field is validated before any computation; a mistake raises :class:`InputError` whose
+``where`` is the field's path in the file (``constraints[2].p``, ``noise.cov``, ``system.B``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .._checks import InputError, as_int, as_matrix, as_scalar, as_vector, check_probability, weight_matrix
+from ..constraints import KINDS, ChanceConstraint, box_constraints
+from ..model import LinearSystem
+from ..noise import DISTRIBUTIONS, NoiseModel, make_noise
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+TOP_KEYS = {"name", "description", "section", "system", "noise", "measurement_noise", "constraints",
+            "controller", "simulation"}
+SYSTEM_KEYS = {"A", "B", "Bw", "C"}
+NOISE_KEYS = {"distribution", "cov", "bound", "df", "samples"}
+CONSTRAINT_KEYS = {"kind", "a", "b", "p", "lower", "upper", "name"}
+CONTROLLER_KEYS = {"method", "horizon", "Q", "R", "tightening", "epsilon", "terminal_noise_scale"}
+SIMULATION_KEYS = {"x0", "steps", "runs", "seed", "constraints_from"}
+TIGHTENINGS = ("gaussian", "cantelli", "quantile")
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    method: str
+    horizon: int
+    Q: np.ndarray
+    R: np.ndarray
+    tightening: str = "gaussian"
+    epsilon: float = 0.2
+    terminal_noise_scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class SimulationSpec:
+    x0: np.ndarray
+    steps: int = 20
+    runs: int = 100
+    seed: int = 0
+    constraints_from: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class Case:
+    """A validated case. ``constraint_source[i]`` is the ``[[constraints]]`` table scalar i came from."""
+
+    name: str
+    description: str
+    section: str
+    system: LinearSystem
+    noise: NoiseModel
+    constraints: tuple[ChanceConstraint, ...]
+    constraint_source: tuple[int, ...]
+    controller: ControllerSpec
+    simulation: SimulationSpec
+    measurement_noise: NoiseModel | None = None
+    raw: dict = field(default_factory=dict, repr=False)
+
+    def with_risk(self, kind: str, p: float) -> "Case":
+        """The same case with every ``kind`` constraint's p replaced (e.g. the p^x sweep of Table 3.1)."""
+        p = check_probability("p", p)
+        cons = tuple(dataclasses.replace(c, p=p) if c.kind == kind else c for c in self.constraints)
+        return dataclasses.replace(self, constraints=cons)
+
+    def with_controller(self, **changes) -> "Case":
+        return dataclasses.replace(self, controller=dataclasses.replace(self.controller, **changes))
+
+    def with_simulation(self, **changes) -> "Case":
+        return dataclasses.replace(self, simulation=dataclasses.replace(self.simulation, **changes))
+
+
+def _unknown_keys(table: dict, allowed: set, where: str) -> None:
+    for key in table:
+        if key not in allowed:
+            path = f"{where}.{key}" if where else key
+            raise InputError(path, f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+
+def _table(data: dict, key: str, required: bool = True) -> dict:
+    if key not in data:
+        if required:
+            raise InputError(key, "section is missing")
+        return {}
+    if not isinstance(data[key], dict):
+        raise InputError(key, "must be a table")
+    return data[key]
+
+
+def _parse_system(t: dict) -> LinearSystem:
+    _unknown_keys(t, SYSTEM_KEYS, "system")
+    for k in ("A", "B"):
+        if k not in t:
+            raise InputError(f"system.{k}", "is required")
+    A = as_matrix("system.A", t["A"])
+    n = A.shape[0]
+    if A.shape[1] != n:
+        raise InputError("system.A", f"must be square, got {A.shape[0]}x{A.shape[1]}")
+    B = as_matrix("system.B", t["B"], n, None)
+    Bw = as_matrix("system.Bw", t["Bw"], n, None) if "Bw" in t else None
+    C = as_matrix("system.C", t["C"], None, n) if "C" in t else None
+    return LinearSystem(A, B, Bw, C)
+
+
+def _parse_noise(t: dict, where: str, dim: int) -> NoiseModel:
+    _unknown_keys(t, NOISE_KEYS, where)
+    dist = t.get("distribution")
+    if dist is None:
+        raise InputError(f"{where}.distribution", "is required")
+    if dist not in DISTRIBUTIONS:
+        raise InputError(f"{where}.distribution", f"unknown distribution {dist!r}; one of {', '.join(DISTRIBUTIONS)}")
+    try:
+        noise = make_noise(dist, t.get("cov"), t.get("bound"), t.get("df"), t.get("samples"), dim)
+    except InputError as err:
+        raise InputError(f"{where}.{err.where}", err.what) from None
+    if noise.dim != dim:
+        raise InputError(f"{where}.cov", f"must be {dim}x{dim}, is {noise.dim}x{noise.dim}")
+    return noise
+
+
+def _parse_constraints(items, system: LinearSystem):
+    if not isinstance(items, list):
+        raise InputError("constraints", "must be an array of tables ([[constraints]])")
+    out, source = [], []
+    for i, t in enumerate(items):
+        where = f"constraints[{i}]"
+        if not isinstance(t, dict):
+            raise InputError(where, "must be a table")
+        _unknown_keys(t, CONSTRAINT_KEYS, where)
+        kind = t.get("kind")
+        if kind not in KINDS:
+            raise InputError(f"{where}.kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
+        if "p" not in t:
+            raise InputError(f"{where}.p", "is required")
+        p = check_probability(f"{where}.p", t["p"])
+        size = {"state": system.n, "input": system.m, "output": None if system.C is None else system.C.shape[0]}[kind]
+        if size is None:
+            raise InputError(f"{where}.kind", "an output constraint needs system.C")
+        has_row, has_box = ("a" in t or "b" in t), ("lower" in t or "upper" in t)
+        if has_row == has_box:
+            raise InputError(where, "give either a and b (one constraint) or lower/upper (a box)")
+        try:
+            if has_row:
+                if "a" not in t or "b" not in t:
+                    raise InputError("a" if "a" not in t else "b", "is required with the other")
+                a = as_vector("a", t["a"], size)
+                cons = [ChanceConstraint(kind, a, as_scalar("b", t["b"]), p, str(t.get("name", "")))]
+            else:
+                cons = box_constraints(kind, t.get("lower"), t.get("upper"), p, size)
+                if not cons:
+                    raise InputError("upper", "the box has no finite bound")
+        except InputError as err:
+            raise InputError(f"{where}.{err.where}", err.what) from None
+        out += cons
+        source += [i] * len(cons)
+    return tuple(out), tuple(source)
+
+
+def _parse_controller(t: dict, system: LinearSystem) -> ControllerSpec:
+    from .methods import METHODS
+
+    _unknown_keys(t, CONTROLLER_KEYS, "controller")
+    method = t.get("method", "psmpc-fixed")
+    if method not in METHODS:
+        raise InputError("controller.method", f"unknown method {method!r}; one of {', '.join(METHODS)}")
+    if "horizon" not in t:
+        raise InputError("controller.horizon", "is required")
+    tight = t.get("tightening", "gaussian")
+    if tight not in TIGHTENINGS:
+        raise InputError("controller.tightening", f"must be one of {', '.join(TIGHTENINGS)}, got {tight!r}")
+    eps = as_scalar("controller.epsilon", t.get("epsilon", 0.2))
+    if not 0 < eps <= 1:
+        raise InputError("controller.epsilon", f"must lie in (0, 1], got {eps:g}")
+    scale = as_scalar("controller.terminal_noise_scale", t.get("terminal_noise_scale", 1.0))
+    if scale < 1:
+        raise InputError("controller.terminal_noise_scale", f"must be >= 1 (W_bar >= W), got {scale:g}")
+    return ControllerSpec(
+        method=method, horizon=as_int("controller.horizon", t["horizon"], minimum=1),
+        Q=weight_matrix("controller.Q", t.get("Q", 1.0), system.n, definite=False),
+        R=weight_matrix("controller.R", t.get("R", 1.0), system.m, definite=True),
+        tightening=tight, epsilon=eps, terminal_noise_scale=scale)
+
+
+def _parse_simulation(t: dict, system: LinearSystem) -> SimulationSpec:
+    _unknown_keys(t, SIMULATION_KEYS, "simulation")
+    if "x0" not in t:
+        raise InputError("simulation.x0", "is required")
+    return SimulationSpec(
+        x0=as_vector("simulation.x0", t["x0"], system.n),
+        steps=as_int("simulation.steps", t.get("steps", 20), minimum=1),
+        runs=as_int("simulation.runs", t.get("runs", 100), minimum=1),
+        seed=as_int("simulation.seed", t.get("seed", 0), minimum=0),
+        constraints_from=as_int("simulation.constraints_from", t.get("constraints_from", 0), minimum=0))
+
+
+def case_from_dict(data: dict, default_name: str = "case") -> Case:
+    """Validate a parsed case document and build the :class:`Case`."""
+    _unknown_keys(data, TOP_KEYS, "")
+    system = _parse_system(_table(data, "system"))
+    if not system.is_stabilisable():
+        raise InputError("system.B", "(A, B) is not stabilisable: an unstable mode is not reachable from the input")
+    noise = _parse_noise(_table(data, "noise"), "noise", system.nw)
+    mnoise = None
+    if "measurement_noise" in data:
+        if system.C is None:
+            raise InputError("measurement_noise", "needs system.C")
+        mnoise = _parse_noise(_table(data, "measurement_noise"), "measurement_noise", system.C.shape[0])
+    if "constraints" not in data:
+        raise InputError("constraints", "at least one [[constraints]] table is required")
+    constraints, source = _parse_constraints(data["constraints"], system)
+    controller = _parse_controller(_table(data, "controller"), system)
+    simulation = _parse_simulation(_table(data, "simulation"), system)
+    name = data.get("name", default_name)
+    if not isinstance(name, str) or not name:
+        raise InputError("name", "must be a non-empty string")
+    return Case(name=name, description=str(data.get("description", "")), section=str(data.get("section", "")),
+                system=system, noise=noise, constraints=constraints, constraint_source=source,
+                controller=controller, simulation=simulation, measurement_noise=mnoise, raw=data)
+
+
+def load_case_file(path) -> Case:
+    """Read and validate a TOML case file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise InputError(str(path), f"cannot read case file ({err.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise InputError(path.name, f"not valid TOML ({err})") from None
+    return case_from_dict(data, default_name=path.stem)

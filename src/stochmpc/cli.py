@@ -1,0 +1,190 @@
+"""Command line: ``stochmpc cases | methods | run | compare | reproduce | bench``.
+
+Exit status 0 done, 2 bad input (one line ``error: <where>: <what>``), 1 internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from ._checks import InputError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2, as the contract says
+        where = "arguments"
+        if message.startswith("argument "):
+            where, _, message = message[len("argument "):].partition(": ")
+            where = where.split("/")[-1]
+        sys.stderr.write(f"error: {where}: {message}\n")
+        raise SystemExit(2)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="stochmpc", description="Stochastic MPC of linear systems with chance constraints.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub.add_parser("cases", help="list the built-in cases")
+    sub.add_parser("methods", help="list the controller methods")
+    for name in ("run", "compare"):
+        q = sub.add_parser(name, help="closed-loop Monte Carlo" + (" of several methods" if name == "compare" else ""))
+        q.add_argument("case", metavar="CASE", help="built-in case name or path to a .toml case file")
+        if name == "run":
+            q.add_argument("--method", help="controller method (default: the case's)")
+        else:
+            q.add_argument("--methods", required=True, help="comma-separated methods")
+        q.add_argument("--runs", type=int)
+        q.add_argument("--steps", type=int)
+        q.add_argument("--seed", type=int)
+        q.add_argument("--json", metavar="PATH", help="write the result document")
+        q.add_argument("--plot", metavar="PATH", help="write a PNG of the runs")
+        q.add_argument("--workers", type=int, help="local worker processes (default: number of cores)")
+        q.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (tcp://host:8786)")
+        q.add_argument("--quiet", action="store_true", help="no progress bar")
+    r = sub.add_parser("reproduce", help="run thesis experiments and write a report")
+    r.add_argument("experiments", nargs="*", metavar="EXPERIMENT")
+    r.add_argument("--quick", action="store_true", help="fewer Monte Carlo runs")
+    r.add_argument("--out", default="out", metavar="DIR")
+    r.add_argument("--workers", type=int)
+    r.add_argument("--scheduler", metavar="ADDRESS")
+    r.add_argument("--quiet", action="store_true")
+    b = sub.add_parser("bench", help="per-step latency against reference implementations")
+    b.add_argument("--json", metavar="PATH")
+    b.add_argument("--quick", action="store_true", help="fewer repetitions")
+    return p
+
+
+def _executor(address):
+    if not address:
+        return None
+    try:
+        from distributed import Client
+    except ImportError:
+        raise InputError("--scheduler", "needs Dask distributed (pip install 'stochmpc[dask]')") from None
+    try:
+        return Client(address, timeout="10s")
+    except (OSError, TimeoutError) as err:
+        raise InputError("--scheduler", f"cannot connect to {address} ({err})") from None
+
+
+def _progress_wanted(args) -> bool:
+    return not args.quiet and sys.stderr.isatty()
+
+
+def _cmd_cases(args) -> None:
+    from .cases import BUILTIN, builtin_case
+
+    for name in BUILTIN:
+        c = builtin_case(name)
+        print(f"{name:20s} §{c.section:8s} {c.description}")
+
+
+def _cmd_methods(args) -> None:
+    from .cases import METHODS
+
+    for m in METHODS.values():
+        print(f"{m.name:15s} {m.section:22s} {m.assumptions}")
+
+
+def _run_like(args, methods: list[str]) -> None:
+    from .cases import resolve_case
+    from .cases.runner import run_case
+
+    case = resolve_case(args.case)
+    executor = _executor(args.scheduler)
+    if args.workers is not None and args.workers < 1:
+        raise InputError("--workers", f"must be >= 1, got {args.workers}")
+    keep = 100 if args.plot else 0
+    runs = []
+    for m in methods:
+        runs.append(run_case(case, m, runs=args.runs, steps=args.steps, seed=args.seed, workers=args.workers,
+                             executor=executor, progress=_progress_wanted(args), keep_trajectories=keep))
+    print(format_table([r.document for r in runs]))
+    if args.json:
+        doc = runs[0].document if args.command == "run" else {"case": case.name, "results": [r.document for r in runs]}
+        _write(args.json, json.dumps(doc, indent=2))
+    if args.plot:
+        from .report import plot_runs
+
+        path = Path(args.plot)
+        for r in runs:
+            target = path if len(runs) == 1 else path.with_name(f"{path.stem}-{r.method}{path.suffix}")
+            plot_runs(r, target)
+
+
+def _write(path, text) -> None:
+    try:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(text)
+    except OSError as err:
+        raise InputError("--json", f"cannot write {path} ({err.strerror})") from None
+
+
+def format_table(docs: list[dict]) -> str:
+    """The summary table printed by ``run`` and ``compare``."""
+    head = (f"{'method':14s} {'constraint':28s} {'p':>6s} {'violation':>9s} {'95% CI':>17s} "
+            f"{'infeas':>6s} {'fallbk':>6s} {'reset/predict':>13s} {'step ms (med/p95)':>18s} {'cost':>10s}")
+    lines = [f"case {docs[0]['case']}: {docs[0]['runs']} runs x {docs[0]['steps']} steps, seed {docs[0]['seed']}",
+             head, "-" * len(head)]
+    for d in docs:
+        sc = d["strategy_counts"] or {}
+        strat = f"{sc.get('reset', '-')}/{sc.get('predict', '-')}"
+        st = d["step_time_ms"]
+        times = f"{st['median']:.3f}/{st['p95']:.3f}" if st else "-"
+        for i, c in enumerate(d["constraints"]):
+            ci = f"[{c['violation_ci95'][0]:.3f}, {c['violation_ci95'][1]:.3f}]"
+            tail = (f" {d['infeasible_steps']:6d} {d['fallback_steps']:6d} {strat:>13s} {times:>18s} "
+                    f"{d['cost_mean']:10.4g}") if i == 0 else ""
+            lines.append(f"{d['method'] if i == 0 else '':14s} {c['name'][:28]:28s} {c['p']:6.3g} "
+                         f"{c['violation_rate']:9.4f} {ci:>17s}{tail}")
+    return "\n".join(lines)
+
+
+def _cmd_reproduce(args) -> None:
+    from .experiments import reproduce
+
+    report = reproduce(args.experiments, quick=args.quick, out=args.out, workers=args.workers,
+                       executor=_executor(args.scheduler), progress=_progress_wanted(args))
+    print(f"report written to {report}")
+
+
+def _cmd_bench(args) -> None:
+    from .bench import run_bench
+
+    run_bench(args.json, quick=args.quick)
+
+
+COMMANDS = {"cases": _cmd_cases, "methods": _cmd_methods, "reproduce": _cmd_reproduce, "bench": _cmd_bench,
+            "run": lambda a: _run_like(a, [a.method] if a.method else [None]),
+            "compare": lambda a: _run_like(a, [m.strip() for m in a.methods.split(",") if m.strip()])}
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "run" and not args.method:
+            from .cases import resolve_case
+
+            args.method = resolve_case(args.case).controller.method
+        COMMANDS[args.command](args)
+    except InputError as err:
+        sys.stderr.write(f"error: {err.where}: {err.what}\n")
+        return 2
+    except ValueError as err:  # a library ValueError reaching here is still the user's input
+        sys.stderr.write(f"error: input: {err}\n")
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    except Exception as err:  # noqa: BLE001 - the contract's exit 1
+        if os.environ.get("STOCHMPC_DEBUG"):
+            raise
+        sys.stderr.write(f"error: internal: {type(err).__name__}: {err}\n")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,53 @@
+"""The online controller interface: parameters in the constructor, work in ``step``.
+
+``step(x) -> u`` computes and returns the input for the current measurement; the record of
+what happened (strategy, fallback, infeasibility, cost) is in ``info``. ``reset()`` starts a
+new closed loop at time 0. Distributed schemes run one such object per agent.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+@dataclass
+class StepInfo:
+    """What one control step did.
+
+    Attributes
+    ----------
+    strategy : str or None
+        ``"reset"`` (S1, (x_bar, X) = (x_t, 0)) or ``"predict"`` (S2) for the p-SMPC family.
+    fallback : bool
+        The solver failed and the shifted previous solution (the recursive-feasibility
+        candidate of §3.4.1) was applied.
+    infeasible : bool
+        No admissible input was found by the method's own problem.
+    cost : float
+        Optimal value J = J_m + J_v (3.17) of the plan applied (nan if none).
+    """
+
+    strategy: str | None = None
+    fallback: bool = False
+    infeasible: bool = False
+    cost: float = float("nan")
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """What the simulator needs from a controller."""
+
+    info: StepInfo
+
+    def reset(self) -> None:
+        """Forget the past; the next ``step`` is at time 0."""
+
+    def step(self, x: np.ndarray) -> np.ndarray:
+        """Input u_t for the measured state x_t."""
+
+
+class InfeasibleStart(ValueError):
+    """The method's problem has no solution at the initial state (time 0)."""

@@ -1,0 +1,335 @@
+"""On-line state-feedback p-SMPC (thesis §3.2.4): control law (3.28), initialisation (3.26).
+
+At every step the sequential procedure of §3.2.4 runs:
+
+1. solve the reset problem S1, (x_bar_t, X_t) = (x_t, 0), a QP;
+2. if S1 is feasible and its cost does not exceed that of the shifted previous plan
+   (the candidate of the recursive-feasibility proof, §3.4.1), apply S1;
+3. otherwise solve the prediction problem S2, (x_bar_t, X_t) = (x_bar_{t|t-1}, X_{t|t-1}), and
+   apply the cheaper of S1 and S2. If S2's solver fails, apply the candidate (``fallback``):
+   it is feasible for S2 by §3.4.1, so the controller never applies an input its problem
+   did not admit.
+
+:class:`FixedGainPSMPC` (``psmpc-fixed``) keeps K_t = K_bar; S2 is the same QP with other
+vectors. :class:`OptimisedGainPSMPC` (``psmpc``) solves S2 as the SDP (3.30)-(3.36), built once
+in cvxpy with parameters x_bar_{t|t-1}, X_{t|t-1}.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .._checks import InputError, as_int, as_vector
+from ..design.psmpc import PSMPCDesign
+from .base import InfeasibleStart, StepInfo
+from .qp import INF, ParametricQP, condensed_cost, prediction_matrices
+
+
+@dataclass
+class Plan:
+    """A solution of S1, S2 or the shifted candidate: (x_bar_t, X_t), u_bar_{t..t+N-1}, K_{t..t+N-1}."""
+
+    xbar0: np.ndarray
+    X0: np.ndarray
+    ubar: np.ndarray
+    gains: np.ndarray
+    cost: float
+    strategy: str
+    accumulated: int          # steps of noise in X0 since the last reset (fixed-gain tables)
+
+    def input_for(self, x: np.ndarray) -> np.ndarray:
+        """(3.28): u_t = u_bar_t + K_t (x_t - x_bar_t)."""
+        return self.ubar[0] + self.gains[0] @ (x - self.xbar0)
+
+
+class _PSMPCBase:
+    """Shared S1/S2 logic. Subclasses provide ``_solve_predict``."""
+
+    method = "psmpc"
+
+    def __init__(self, design: PSMPCDesign, constraints_from: int = 0):
+        if not isinstance(design, PSMPCDesign):
+            raise InputError("design", "must be a PSMPCDesign (see stochmpc.design_psmpc)")
+        self.design = design
+        self.constraints_from = as_int("constraints_from", constraints_from, minimum=0)
+        d = design
+        self._Wx = d.Bw @ d.W @ d.Bw.T
+        self._pred = prediction_matrices(d.A, d.B, d.K, d.N)
+        self._H, self._F, self._Y = condensed_cost(self._pred, d.Q, d.R, d.S)
+        self._build_rows()
+        self._qp = ParametricQP(self._H, self._G)
+        self.info = StepInfo()
+        self.reset()
+
+    # ------------------------------------------------------------------ problem rows (built once)
+    def _build_rows(self):
+        d, P = self.design, self._pred
+        G, E, kinds = [], [], []   # kinds: (type, k, index)
+        for k in range(1, d.N):
+            for r, g in enumerate(d.state_rows):
+                G.append(g @ P.Gx[k]); E.append(g @ P.Ox[k]); kinds.append(("state", k, r))
+        for k in range(d.N):
+            for s, c in enumerate(d.input_rows):
+                G.append(c @ P.Gu[k]); E.append(c @ P.Ou[k]); kinds.append(("input", k, s))
+        for i, hrow in enumerate(d.terminal_H):
+            G.append(hrow @ P.Gx[d.N]); E.append(hrow @ P.Ox[d.N]); kinds.append(("terminal", d.N, i))
+        nv = P.Gx.shape[2]
+        self._G = np.array(G).reshape(-1, nv)
+        self._E = np.array(E).reshape(-1, d.n)
+        self._kinds = kinds
+        last = d.state_rhs.shape[0] - 1
+        tables = []
+        for J0 in range(last + 1):
+            b = np.empty(len(kinds))
+            for row, (typ, k, i) in enumerate(kinds):
+                J = min(J0 + k, last)
+                b[row] = (d.state_rhs[J, i] if typ == "state" else
+                          d.input_rhs[J, i] if typ == "input" else d.terminal_h[i])
+            tables.append(b)
+        self._b_tables = np.array(tables).reshape(last + 1, len(kinds))
+        self._state_step = np.array([k if typ == "state" else -1 for typ, k, _ in kinds])
+
+    def _rhs(self, xbar0: np.ndarray, J0: int, t: int) -> np.ndarray:
+        b = self._b_tables[min(J0, self._b_tables.shape[0] - 1)] - self._E @ xbar0
+        if t < self.constraints_from:
+            # state constraints at absolute times before constraints_from are not enforced
+            b = b.copy()
+            b[(self._state_step >= 0) & (t + self._state_step < self.constraints_from)] = INF
+        return b
+
+    # ------------------------------------------------------------------ lifecycle
+    def reset(self) -> None:
+        """Start a new closed loop: time 0, no previous plan."""
+        self.t = 0
+        self._prev: Plan | None = None
+        self.info = StepInfo()
+
+    def step(self, x) -> np.ndarray:
+        """Apply the sequential procedure of §3.2.4 at the measured state ``x``; return u_t."""
+        x = as_vector("x", x, self.design.n)
+        t = self.t
+        s1 = self._solve_reset(x, t)
+        if self._prev is None:
+            if s1 is None:
+                raise InfeasibleStart(f"x0: the {self.method} problem is infeasible at the initial state "
+                                      f"{np.array2string(x, precision=4)} (S1 has no solution)")
+            chosen, info = s1, StepInfo(strategy="reset", cost=s1.cost)
+        else:
+            candidate = self._shifted_candidate()
+            if s1 is not None and s1.cost <= candidate.cost:
+                chosen, info = s1, StepInfo(strategy="reset", cost=s1.cost)
+            else:
+                s2 = self._solve_predict(candidate, t)
+                if s2 is None:
+                    chosen = candidate
+                    info = StepInfo(strategy="predict", fallback=True, cost=candidate.cost,
+                                    infeasible=not self._admissible(candidate, t))
+                elif s1 is not None and s1.cost <= s2.cost:
+                    chosen, info = s1, StepInfo(strategy="reset", cost=s1.cost)
+                else:
+                    chosen, info = s2, StepInfo(strategy="predict", cost=s2.cost)
+        self._prev = chosen
+        self.info = info
+        self.t = t + 1
+        return chosen.input_for(x)
+
+    # ------------------------------------------------------------------ the three plans
+    def _plan_from_v(self, v, xbar0, X0, accumulated, strategy, jv) -> Plan:
+        d = self.design
+        ubar = (np.einsum("kij,j->ki", self._pred.Ou, xbar0) + np.einsum("kij,j->ki", self._pred.Gu, v))
+        cost = float(0.5 * v @ self._H @ v + (self._F @ xbar0) @ v + xbar0 @ self._Y @ xbar0) + jv
+        gains = d.gains_s1 if strategy == "reset" else np.repeat(d.K[None], d.N, axis=0)
+        return Plan(xbar0, X0, ubar, gains, cost, strategy, accumulated)
+
+    def _solve_reset(self, x, t) -> Plan | None:
+        """S1: (x_bar_t, X_t) = (x_t, 0); gains fixed offline, so a QP."""
+        d = self.design
+        if t >= self.constraints_from and len(d.state_rows):
+            if np.any(d.state_rows @ x > d.state_rhs[0] + 1e-12):
+                return None   # (3.9)/(3.10) at k = 0 with X = 0 fails: the reset is not admissible
+        v, _, status = self._qp.solve(self._F @ x, self._rhs(x, 0, t))
+        if status != "optimal":
+            return None
+        return self._plan_from_v(v, x, np.zeros((d.n, d.n)), 0, "reset", float(d.jv[0]))
+
+    def _shifted_candidate(self) -> Plan:
+        """{u_bar_{t|t-1}, ..., K_bar x_bar_{t+N-1|t-1}}, {K_{t|t-1}, ..., K_bar} from (x_bar_{t|t-1}, X_{t|t-1})."""
+        d, p = self.design, self._prev
+        Acl0 = d.A + d.B @ p.gains[0]
+        xbar0 = d.A @ p.xbar0 + d.B @ p.ubar[0]
+        X0 = Acl0 @ p.X0 @ Acl0.T + self._Wx                          # (3.8)
+        xN = self._terminal_state(p)
+        ubar = np.vstack([p.ubar[1:], (d.K @ xN)[None]])
+        gains = np.concatenate([p.gains[1:], d.K[None]], axis=0)
+        cost = self._mean_cost(xbar0, ubar) + self._variance_cost(X0, gains)
+        return Plan(xbar0, X0, ubar, gains, cost, "predict", p.accumulated + 1)
+
+    def _terminal_state(self, plan: Plan) -> np.ndarray:
+        d, x = self.design, plan.xbar0
+        for u in plan.ubar:
+            x = d.A @ x + d.B @ u
+        return x
+
+    def _mean_cost(self, xbar0, ubar) -> float:
+        """J_m (3.18)."""
+        d, x, total = self.design, xbar0, 0.0
+        for u in ubar:
+            total += float(x @ d.Q @ x + u @ d.R @ u)
+            x = d.A @ x + d.B @ u
+        return total + float(x @ d.S @ x)
+
+    def _variance_cost(self, X0, gains) -> float:
+        """J_v (3.19)."""
+        d, X, total = self.design, X0, 0.0
+        for K in gains:
+            total += float(np.trace((d.Q + K.T @ d.R @ K) @ X))
+            Acl = d.A + d.B @ K
+            X = Acl @ X @ Acl.T + self._Wx
+        return total + float(np.trace(d.S @ X))
+
+    def _admissible(self, plan: Plan, t: int) -> bool:
+        """Does the candidate satisfy the fixed-gain constraint rows (used to flag infeasibility)?"""
+        return True
+
+    def _solve_predict(self, candidate: Plan, t: int) -> Plan | None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class FixedGainPSMPC(_PSMPCBase):
+    """``psmpc-fixed``: p-SMPC with K_t = K_bar and exact tightening (3.9)/(3.12) (Remark 2, §4.1.4).
+
+    S1 and S2 are the same parametric QP: S2 changes only x_bar_0 and the row of the tightening
+    table (the number of noise steps accumulated in X_t since the last reset).
+
+    Parameters
+    ----------
+    design : PSMPCDesign
+        A ``variant="fixed"`` design.
+    constraints_from : int
+        First time step at which state constraints are enforced (as in the thesis' academic
+        example, where x_0 lies outside the feasible region).
+    """
+
+    method = "psmpc-fixed"
+
+    def __init__(self, design: PSMPCDesign, constraints_from: int = 0):
+        if design.variant != "fixed":
+            raise InputError("design", "psmpc-fixed needs a design with variant='fixed'")
+        super().__init__(design, constraints_from)
+
+    def _solve_predict(self, candidate: Plan, t: int) -> Plan | None:
+        d = self.design
+        J0 = candidate.accumulated
+        v, _, status = self._qp.solve(self._F @ candidate.xbar0, self._rhs(candidate.xbar0, J0, t))
+        if status != "optimal":
+            return None
+        jv = float(d.jv[min(J0, len(d.jv) - 1)])
+        return self._plan_from_v(v, candidate.xbar0, candidate.X0, J0, "predict", jv)
+
+    def _admissible(self, plan: Plan, t: int) -> bool:
+        d = self.design
+        x, xs = plan.xbar0, [plan.xbar0]
+        for u in plan.ubar:
+            x = d.A @ x + d.B @ u
+            xs.append(x)
+        xs = np.array(xs)
+        # v of the candidate: u_bar_k - K_bar x_bar_k
+        v = (plan.ubar - xs[:-1] @ d.K.T).ravel()
+        b = self._rhs(plan.xbar0, plan.accumulated, t)
+        return bool(np.all(self._G @ v <= b + 1e-6 * np.maximum(1.0, np.abs(b))))
+
+
+class OptimisedGainPSMPC(_PSMPCBase):
+    """``psmpc``: p-SMPC with gains optimised on-line (LMIs (3.30)-(3.36), linear constraints (3.10), (3.13)).
+
+    S1 needs no on-line variance term (§3.2.4): its gains are the offline minimisers of J_v
+    with X_0 = 0 (``design.gains_s1``), so S1 is a QP. S2 is an SDP built once in cvxpy with
+    parameters (x_bar_{t|t-1}, X_{t|t-1}) and solved by Clarabel.
+
+    The SDP uses the cost and LMIs in reduced form: with the P_i of (3.32), (3.34)-(3.36) are
+    equivalent to J = J_m + sum tr(Q X_i) + tr(R U_i) + tr(S X_N) with (3.31) U_i >= G_i X_i^{-1} G_i'
+    (the P-block splits into its mean and covariance parts and the cost is linear in P), and
+    (3.30) is taken in its Schur-reduced form X_{i+1} - Bw W Bw' >= (A X_i + B G_i) X_i^{-1} (.)',
+    which does not need W to be invertible. Same optimum, smaller cones.
+    """
+
+    method = "psmpc"
+
+    def __init__(self, design: PSMPCDesign, constraints_from: int = 0, solver: str = "CLARABEL"):
+        if design.variant != "optimised":
+            raise InputError("design", "psmpc needs a design with variant='optimised'")
+        self.solver = solver
+        super().__init__(design, constraints_from)
+        self._build_sdp()
+
+    def _build_sdp(self):
+        import cvxpy as cp
+
+        d = self.design
+        n, m, N = d.n, d.m, d.N
+        self._p_xbar0 = cp.Parameter(n)
+        self._p_X0 = cp.Parameter((n, n), symmetric=True)
+        nr = len(d.state_bounds)
+        self._p_relax = cp.Parameter((N, max(nr, 1)), nonneg=True)
+        ubar = cp.Variable((N, m))
+        xbar = cp.Variable((N + 1, n))
+        X = [self._p_X0] + [cp.Variable((n, n), symmetric=True) for _ in range(N)]
+        G = [cp.Variable((m, n)) for _ in range(N)]
+        U = [cp.Variable((m, m), symmetric=True) for _ in range(N)]
+        cons = [xbar[0] == self._p_xbar0]
+        cost = 0
+        for k in range(N):
+            cons.append(xbar[k + 1] == d.A @ xbar[k] + d.B @ ubar[k])
+            M = d.A @ X[k] + d.B @ G[k]
+            cons.append(cp.bmat([[X[k + 1] - self._Wx, M], [M.T, X[k]]]) >> 0)          # (3.30)
+            cons.append(cp.bmat([[U[k], G[k]], [G[k].T, X[k]]]) >> 0)                      # (3.31)
+            if k >= 1:
+                for r, b in enumerate(d.state_rows):                                        # (3.10)
+                    cons.append(b @ xbar[k] <= d.state_offset[r] - d.state_slope[r] * (b @ X[k] @ b)
+                                + self._p_relax[k, r])
+            for s, c in enumerate(d.input_rows):                                            # (3.13)
+                cons.append(c @ ubar[k] <= d.input_offset[s] - d.input_slope[s] * (c @ U[k] @ c))
+            cost += cp.quad_form(xbar[k], d.Q) + cp.quad_form(ubar[k], d.R)
+            cost += cp.trace(d.Q @ X[k]) + cp.trace(d.R @ U[k])
+        if len(d.terminal_h):
+            cons.append(d.terminal_H @ xbar[N] <= d.terminal_h)                              # (3.20)
+        cons.append(d.Xbar - X[N] >> 0)                                                      # (3.21)
+        cost += cp.quad_form(xbar[N], d.S) + cp.trace(d.S @ X[N])
+        self._sdp = cp.Problem(cp.Minimize(cost), cons)
+        self._sdp_vars = (ubar, xbar, X, G)
+        self._p_relax.value = np.zeros(self._p_relax.shape)
+        self._p_xbar0.value = np.zeros(n)
+        self._p_X0.value = self._Wx.copy()
+        self._sdp.is_dcp(dpp=True)
+
+    def _solve_predict(self, candidate: Plan, t: int) -> Plan | None:
+        import cvxpy as cp
+
+        d = self.design
+        self._p_xbar0.value = candidate.xbar0
+        self._p_X0.value = 0.5 * (candidate.X0 + candidate.X0.T)
+        relax = np.zeros(self._p_relax.shape)
+        for k in range(d.N):
+            if t + k < self.constraints_from:
+                relax[k, :] = 1e6
+        self._p_relax.value = relax
+        try:
+            self._sdp.solve(solver=self.solver, warm_start=True)
+        except cp.error.SolverError:
+            return None
+        if self._sdp.status != cp.OPTIMAL:
+            return None
+        ubar, _, X, G = self._sdp_vars
+        gains = np.array([G[k].value @ np.linalg.pinv(X[k].value if k else candidate.X0, hermitian=True)
+                          for k in range(d.N)])
+        return Plan(candidate.xbar0, candidate.X0, np.array(ubar.value), gains, float(self._sdp.value),
+                    "predict", candidate.accumulated)
+
+
+def make_psmpc_controller(design: PSMPCDesign, constraints_from: int = 0):
+    """The controller for a design: fixed gains -> ``psmpc-fixed``, optimised -> ``psmpc``."""
+    if design.variant == "fixed":
+        return FixedGainPSMPC(design, constraints_from)
+    return OptimisedGainPSMPC(design, constraints_from)

@@ -1,0 +1,3 @@
+from .plots import plot_runs
+
+__all__ = ['plot_runs']

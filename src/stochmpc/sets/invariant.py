@@ -1,0 +1,86 @@
+"""Invariant sets: the maximal positively invariant set (terminal set (3.20)/(3.22)) and the
+outer epsilon-approximation of the minimal robust positively invariant set (Rakovic et al., 2005)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._checks import InputError, as_matrix
+from ..model import spectral_radius
+from .polytope import Polytope
+
+
+class EmptyTerminalSet(InputError):
+    """The constraint set does not contain the origin in its interior: no terminal set exists."""
+
+
+def maximal_positive_invariant(Phi, constraints: Polytope, max_iter: int = 500) -> Polytope:
+    """Largest set O inside ``constraints`` with Phi O subset of O (Gilbert and Tan's algorithm).
+
+    O_k = {x : H Phi^i x <= h, i = 0..k}; stop when the rows for i = k+1 are implied by O_k.
+    Requires Phi Schur stable and 0 in the interior of the constraint set.
+
+    Raises
+    ------
+    EmptyTerminalSet
+        If some h_i <= 0 (the origin is not interior, so the set is empty or has no interior).
+    """
+    Phi = as_matrix("Phi", Phi)
+    if spectral_radius(Phi) >= 1:
+        raise InputError("Phi", f"must be Schur stable (spectral radius {spectral_radius(Phi):.4g})")
+    H, h = constraints.H, constraints.h
+    if np.any(h <= 0):
+        rows = [int(i) for i in np.flatnonzero(h <= 0)]
+        err = EmptyTerminalSet("terminal_set", f"tightened constraint(s) {rows} exclude the origin "
+                               f"(right-hand side {h.min():.4g} <= 0): no terminal set exists")
+        err.rows = rows
+        raise err
+    current = Polytope(H, h)
+    M = Phi.copy()
+    for _ in range(max_iter):
+        new_rows = H @ M
+        if all(current.support(row) <= hi + 1e-9 * max(1.0, abs(hi)) for row, hi in zip(new_rows, h)):
+            return current.remove_redundancy()
+        current = Polytope(np.vstack([current.H, new_rows]), np.concatenate([current.h, h]))
+        M = Phi @ M
+    raise InputError("terminal_set", f"not finitely determined within {max_iter} steps "
+                     "(is the constraint set bounded or (Phi, H) observable?)")
+
+
+def is_positively_invariant(Phi, P: Polytope, tol: float = 1e-8) -> bool:
+    """Phi P subset of P, checked row by row with support functions."""
+    Phi = as_matrix("Phi", Phi)
+    return all(P.support(Phi.T @ row) <= hi + tol * max(1.0, abs(hi)) for row, hi in zip(P.H, P.h))
+
+
+def mrpi_outer_approximation(Phi, W: Polytope, epsilon: float = 1e-3, max_s: int = 500) -> Polytope:
+    """Outer epsilon-approximation of the minimal RPI set of x+ = Phi x + w, w in W (0 in int W).
+
+    Rakovic, Kerrigan, Kouramas, Mayne (IEEE TAC 2005): find s and alpha with Phi^s W subset
+    alpha W, then F = (1 - alpha)^{-1} (W + Phi W + ... + Phi^{s-1} W) is RPI and contains the
+    minimal RPI set, within an epsilon-ball of it.
+    """
+    Phi = as_matrix("Phi", Phi)
+    if spectral_radius(Phi) >= 1:
+        raise InputError("Phi", "must be Schur stable")
+    if np.any(W.h <= 0):
+        raise InputError("W", "must contain the origin in its interior")
+    n = Phi.shape[0]
+    E = np.vstack([np.eye(n), -np.eye(n)])
+    Ms = np.eye(n)
+    support_sum = np.zeros(2 * n)      # h_{F_s}(+-e_j)
+    for s in range(1, max_s + 1):
+        support_sum += np.array([W.support(Ms.T @ e) for e in E])
+        Ms = Phi @ Ms                   # Phi^s
+        alpha = max(W.support(Ms.T @ row) / hi for row, hi in zip(W.H, W.h))
+        # error bound of the paper: alpha/(1-alpha) * max_j h_{F_s}(+-e_j) <= epsilon
+        if alpha < 1 and alpha / (1 - alpha) * support_sum.max() <= epsilon:
+            break
+    else:
+        raise InputError("epsilon", f"no s <= {max_s} reaches the requested accuracy")
+    Fs = W
+    Mi = np.eye(n)
+    for _ in range(1, s):
+        Mi = Phi @ Mi
+        Fs = Fs.minkowski_sum(W.linear_map(Mi))
+    return Fs.scale(1.0 / (1.0 - alpha))

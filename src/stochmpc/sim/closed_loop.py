@@ -1,0 +1,83 @@
+"""One closed-loop run: the plant (3.1) driven by a controller and a pre-drawn noise sequence."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..constraints import ChanceConstraint
+from ..control.base import Controller
+from ..model import LinearSystem
+from ..noise import NoiseModel
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """Everything a Monte Carlo run needs; picklable, so it can be shipped to workers.
+
+    ``controller_factory`` is a picklable callable returning a fresh :class:`Controller`
+    (for instance ``functools.partial(FixedGainPSMPC, design, constraints_from=1)``).
+    """
+
+    system: LinearSystem
+    noise: NoiseModel
+    constraints: tuple[ChanceConstraint, ...]
+    controller_factory: Callable[[], Controller]
+    x0: np.ndarray
+    steps: int
+    Q: np.ndarray
+    R: np.ndarray
+    constraints_from: int = 0
+
+
+@dataclass
+class RunRecord:
+    """The reduced outcome of one run (what the Monte Carlo keeps)."""
+
+    violations: np.ndarray        # (n_constraints, steps) bool
+    counts: dict                  # reset / predict / fallback / infeasible
+    step_times: np.ndarray        # (steps,) seconds
+    cost: float
+    input_abs_sum: float
+    mean_square_state: float
+    x: np.ndarray | None = None   # (steps + 1, n) if trajectories are kept
+    u: np.ndarray | None = None   # (steps, m)
+
+
+def noise_sequence(noise: NoiseModel, seed: np.random.SeedSequence, steps: int) -> np.ndarray:
+    """The run's noise, drawn up front from its own seed so every method sees the same draws."""
+    return noise.sample(np.random.default_rng(seed), steps)
+
+
+def simulate(scenario: Scenario, seed: np.random.SeedSequence, keep_trajectory: bool = False) -> RunRecord:
+    """Run one closed loop from ``scenario.x0`` for ``scenario.steps`` steps."""
+    sc = scenario
+    w = noise_sequence(sc.noise, seed, sc.steps)
+    ctrl = sc.controller_factory()
+    ctrl.reset()
+    n, m = sc.system.n, sc.system.m
+    x = np.zeros((sc.steps + 1, n))
+    u = np.zeros((sc.steps, m))
+    x[0] = sc.x0
+    times = np.zeros(sc.steps)
+    counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0}
+    clock = time.perf_counter
+    for t in range(sc.steps):
+        t0 = clock()
+        u[t] = ctrl.step(x[t])
+        times[t] = clock() - t0
+        info = ctrl.info
+        if info.strategy in counts:
+            counts[info.strategy] += 1
+        counts["fallback"] += bool(info.fallback)
+        counts["infeasible"] += bool(info.infeasible)
+        x[t + 1] = sc.system.step(x[t], u[t], w[t])
+    viol = np.array([c.value(x[:-1], u, sc.system) > c.b for c in sc.constraints]).reshape(len(sc.constraints), sc.steps)
+    cost = float(np.einsum("ti,ij,tj->", x[:-1], sc.Q, x[:-1]) + np.einsum("ti,ij,tj->", u, sc.R, u))
+    half = sc.steps // 2
+    mss = float(np.mean(np.sum(x[half:sc.steps] ** 2, axis=1))) if sc.steps else float("nan")
+    return RunRecord(viol, counts, times, cost, float(np.abs(u).sum()), mss,
+                     x if keep_trajectory else None, u if keep_trajectory else None)
