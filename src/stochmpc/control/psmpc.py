@@ -33,15 +33,24 @@ class Plan:
 
     xbar0: np.ndarray
     X0: np.ndarray
-    ubar: np.ndarray
-    gains: np.ndarray
+    ubar: np.ndarray | None   # (N, m); None for fixed-gain plans, which keep v instead
+    gains: np.ndarray | None  # (N, m, n)
     cost: float
     strategy: str
     accumulated: int          # steps of noise in X0 since the last reset (fixed-gain tables)
+    ubar0: np.ndarray | None = None
+    gain0: np.ndarray | None = None
+    v: np.ndarray | None = None   # condensed variables, u_bar_k = K_bar x_bar_k + v_k (fixed gains)
+
+    def __post_init__(self):
+        if self.ubar0 is None:
+            self.ubar0 = self.ubar[0]
+        if self.gain0 is None:
+            self.gain0 = self.gains[0]
 
     def input_for(self, x: np.ndarray) -> np.ndarray:
         """(3.28): u_t = u_bar_t + K_t (x_t - x_bar_t)."""
-        return self.ubar[0] + self.gains[0] @ (x - self.xbar0)
+        return self.ubar0 + self.gain0 @ (x - self.xbar0)
 
 
 class _PSMPCBase:
@@ -60,6 +69,7 @@ class _PSMPCBase:
         self._H, self._F, self._Y = condensed_cost(self._pred, d.Q, d.R, d.S)
         self._build_rows()
         self._qp = ParametricQP(self._H, self._G)
+        self._zero_cov = np.zeros((d.n, d.n))
         self.info = StepInfo()
         self.reset()
 
@@ -108,7 +118,9 @@ class _PSMPCBase:
 
     def step(self, x) -> np.ndarray:
         """Apply the sequential procedure of §3.2.4 at the measured state ``x``; return u_t."""
-        x = as_vector("x", x, self.design.n)
+        x = np.asarray(x, dtype=float)
+        if x.shape != (self.design.n,):
+            x = as_vector("x", x, self.design.n)
         t = self.t
         s1 = self._solve_reset(x, t)
         if self._prev is None:
@@ -136,10 +148,10 @@ class _PSMPCBase:
         return chosen.input_for(x)
 
     # ------------------------------------------------------------------ the three plans
-    def _plan_from_v(self, v, xbar0, X0, accumulated, strategy, jv) -> Plan:
+    def _plan_from_v(self, v, xbar0, X0, accumulated, strategy, jv, fval) -> Plan:
         d = self.design
         ubar = (np.einsum("kij,j->ki", self._pred.Ou, xbar0) + np.einsum("kij,j->ki", self._pred.Gu, v))
-        cost = float(0.5 * v @ self._H @ v + (self._F @ xbar0) @ v + xbar0 @ self._Y @ xbar0) + jv
+        cost = float(fval + xbar0 @ self._Y @ xbar0) + jv
         gains = d.gains_s1 if strategy == "reset" else np.repeat(d.K[None], d.N, axis=0)
         return Plan(xbar0, X0, ubar, gains, cost, strategy, accumulated)
 
@@ -149,10 +161,10 @@ class _PSMPCBase:
         if t >= self.constraints_from and len(d.state_rows):
             if np.any(d.state_rows @ x > d.state_rhs[0] + 1e-12):
                 return None   # (3.9)/(3.10) at k = 0 with X = 0 fails: the reset is not admissible
-        v, _, status = self._qp.solve(self._F @ x, self._rhs(x, 0, t))
+        v, fval, status = self._qp.solve(self._F @ x, self._rhs(x, 0, t))
         if status != "optimal":
             return None
-        return self._plan_from_v(v, x, np.zeros((d.n, d.n)), 0, "reset", float(d.jv[0]))
+        return self._plan_from_v(v, x, self._zero_cov, 0, "reset", float(d.jv[0]), fval)
 
     def _shifted_candidate(self) -> Plan:
         """{u_bar_{t|t-1}, ..., K_bar x_bar_{t+N-1|t-1}}, {K_{t|t-1}, ..., K_bar} from (x_bar_{t|t-1}, X_{t|t-1})."""
@@ -218,27 +230,38 @@ class FixedGainPSMPC(_PSMPCBase):
         if design.variant != "fixed":
             raise InputError("design", "psmpc-fixed needs a design with variant='fixed'")
         super().__init__(design, constraints_from)
+        self._Phi = design.Phi
+        self._zero_input = np.zeros(design.m)
+
+    def _plan_from_v(self, v, xbar0, X0, accumulated, strategy, jv, fval) -> Plan:
+        # with K_t = K_bar, u_bar_0 = K_bar x_bar_0 + v_0: the plan is carried by v alone
+        d = self.design
+        return Plan(xbar0, X0, None, None, float(fval + xbar0 @ self._Y @ xbar0) + jv, strategy, accumulated,
+                    ubar0=d.K @ xbar0 + v[:d.m], gain0=d.K, v=v)
+
+    def _shifted_candidate(self) -> Plan:
+        """Shifted plan in closed form: v_c = [v_1..v_{N-1}, 0] (u_bar_N = K_bar x_bar_N), from x_bar_{t|t-1}."""
+        d, p = self.design, self._prev
+        xbar0 = self._Phi @ p.xbar0 + d.B @ p.v[:d.m]
+        v = np.concatenate([p.v[d.m:], self._zero_input])
+        J = p.accumulated + 1
+        cost = float(0.5 * v @ self._H @ v + (self._F @ xbar0) @ v + xbar0 @ self._Y @ xbar0) + self._jv(J)
+        return Plan(xbar0, d.covariance(J), None, None, cost, "predict", J,
+                    ubar0=d.K @ xbar0 + v[:d.m], gain0=d.K, v=v)
+
+    def _jv(self, J: int) -> float:
+        return float(self.design.jv[min(J, len(self.design.jv) - 1)])
 
     def _solve_predict(self, candidate: Plan, t: int) -> Plan | None:
-        d = self.design
         J0 = candidate.accumulated
-        v, _, status = self._qp.solve(self._F @ candidate.xbar0, self._rhs(candidate.xbar0, J0, t))
+        v, fval, status = self._qp.solve(self._F @ candidate.xbar0, self._rhs(candidate.xbar0, J0, t))
         if status != "optimal":
             return None
-        jv = float(d.jv[min(J0, len(d.jv) - 1)])
-        return self._plan_from_v(v, candidate.xbar0, candidate.X0, J0, "predict", jv)
+        return self._plan_from_v(v, candidate.xbar0, candidate.X0, J0, "predict", self._jv(J0), fval)
 
     def _admissible(self, plan: Plan, t: int) -> bool:
-        d = self.design
-        x, xs = plan.xbar0, [plan.xbar0]
-        for u in plan.ubar:
-            x = d.A @ x + d.B @ u
-            xs.append(x)
-        xs = np.array(xs)
-        # v of the candidate: u_bar_k - K_bar x_bar_k
-        v = (plan.ubar - xs[:-1] @ d.K.T).ravel()
         b = self._rhs(plan.xbar0, plan.accumulated, t)
-        return bool(np.all(self._G @ v <= b + 1e-6 * np.maximum(1.0, np.abs(b))))
+        return bool(np.all(self._G @ plan.v <= b + 1e-6 * np.maximum(1.0, np.abs(b))))
 
 
 class OptimisedGainPSMPC(_PSMPCBase):
@@ -246,7 +269,7 @@ class OptimisedGainPSMPC(_PSMPCBase):
 
     S1 needs no on-line variance term (§3.2.4): its gains are the offline minimisers of J_v
     with X_0 = 0 (``design.gains_s1``), so S1 is a QP. S2 is an SDP built once in cvxpy with
-    parameters (x_bar_{t|t-1}, X_{t|t-1}) and solved by Clarabel.
+    parameters (x_bar_{t|t-1}, X_{t|t-1}) and solved by SCS (tolerance 1e-7), Clarabel if SCS fails.
 
     The SDP uses the cost and LMIs in reduced form: with the P_i of (3.32), (3.34)-(3.36) are
     equivalent to J = J_m + sum tr(Q X_i) + tr(R U_i) + tr(S X_N) with (3.31) U_i >= G_i X_i^{-1} G_i'
@@ -257,10 +280,11 @@ class OptimisedGainPSMPC(_PSMPCBase):
 
     method = "psmpc"
 
-    def __init__(self, design: PSMPCDesign, constraints_from: int = 0, solver: str = "CLARABEL"):
+    SOLVERS = (("SCS", {"eps_abs": 1e-7, "eps_rel": 1e-7}), ("CLARABEL", {}))
+
+    def __init__(self, design: PSMPCDesign, constraints_from: int = 0):
         if design.variant != "optimised":
             raise InputError("design", "psmpc needs a design with variant='optimised'")
-        self.solver = solver
         super().__init__(design, constraints_from)
         self._build_sdp()
 
@@ -315,11 +339,16 @@ class OptimisedGainPSMPC(_PSMPCBase):
             if t + k < self.constraints_from:
                 relax[k, :] = 1e6
         self._p_relax.value = relax
-        try:
-            self._sdp.solve(solver=self.solver, warm_start=True)
-        except cp.error.SolverError:
-            return None
-        if self._sdp.status != cp.OPTIMAL:
+        # SCS at tight tolerances is ~4x faster than Clarabel here (measured in ``stochmpc bench``);
+        # Clarabel is the second try before the shifted candidate is used
+        for solver, options in self.SOLVERS:
+            try:
+                self._sdp.solve(solver=solver, warm_start=True, **options)
+            except cp.error.SolverError:
+                continue
+            if self._sdp.status == cp.OPTIMAL:
+                break
+        else:
             return None
         ubar, _, X, G = self._sdp_vars
         gains = np.array([G[k].value @ np.linalg.pinv(X[k].value if k else candidate.X0, hermitian=True)

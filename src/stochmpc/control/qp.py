@@ -82,8 +82,7 @@ class ParametricQP:
 
     def solve(self, f: np.ndarray, b: np.ndarray):
         """Return (v, value of 0.5 v'Hv + f'v, status) with status in {"optimal", "infeasible", "failed"}."""
-        f = np.ascontiguousarray(f, dtype=float)
-        b = np.ascontiguousarray(np.minimum(b, INF), dtype=float)
+        b = np.minimum(b, INF)
         if self.G.shape[0] == 0:
             v = -np.linalg.solve(self.H, f)
             return v, float(0.5 * v @ self.H @ v + f @ v), "optimal"
@@ -95,10 +94,9 @@ class ParametricQP:
         v, fval, flag, _ = self._model.solve()
         self.last_exitflag = int(flag)
         if flag in EXIT_OPTIMAL:
-            v = np.array(v, dtype=float)
+            v = np.asarray(v, dtype=float)
             # never trust a solution that does not satisfy the problem's own constraints
-            scale = np.maximum(1.0, np.abs(b))
-            if np.all(self.G @ v <= b + 1e-6 * scale):
+            if np.all(self.G @ v <= b + 1e-6 * np.maximum(1.0, np.abs(b))):
                 return v, float(fval), "optimal"
             return v, float(fval), "failed"
         if flag == EXIT_INFEASIBLE:

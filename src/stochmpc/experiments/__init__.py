@@ -1,0 +1,34 @@
+"""Thesis experiments (``stochmpc reproduce``): each returns rows of ours beside the thesis' values."""
+
+from __future__ import annotations
+
+import platform
+import time
+from pathlib import Path
+
+from .._checks import InputError
+from . import chapter2, chapter3
+from .base import Context
+from .report import write_results
+
+EXPERIMENTS = {**chapter2.EXPERIMENTS, **chapter3.EXPERIMENTS}
+
+
+def reproduce(ids=None, *, quick: bool = False, out="out", workers=None, executor=None, progress=False) -> Path:
+    """Run experiments (all by default) and write report.md, report.html, results.json and figures to ``out``."""
+    ids = list(ids) if ids else list(EXPERIMENTS)
+    for i in ids:
+        if i not in EXPERIMENTS:
+            raise InputError("EXPERIMENT", f"unknown experiment {i!r}; one of {', '.join(EXPERIMENTS)}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ctx = Context(out, quick, workers, executor, progress)
+    started = time.perf_counter()
+    results = {"experiments": [EXPERIMENTS[i](ctx) for i in ids]}
+    header = (f"{'Quick' if quick else 'Full'} reproduction of {len(ids)} experiment(s) in "
+              f"{time.perf_counter() - started:.0f} s on {platform.machine()} / Python {platform.python_version()}. "
+              "'thesis' is the value printed in the thesis (— where it gives a figure only).")
+    return write_results(results, out, header)
+
+
+__all__ = ["reproduce", "EXPERIMENTS"]

@@ -1,0 +1,44 @@
+"""Experiment context and result rows (the ``results.json`` schema of the contract)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+
+@dataclass
+class Context:
+    out: Path
+    quick: bool = False
+    workers: int | None = None
+    executor: object = None
+    progress: bool = False
+    cache: dict = field(default_factory=dict)
+
+    def runs(self, full: int, quick: int) -> int:
+        return quick if self.quick else full
+
+
+def row(quantity: str, ours, thesis=None, *, method=None, unit=None, ci=None, **keys) -> dict:
+    """One result row: ours beside the thesis' value."""
+    out = {"quantity": quantity, "method": method, "ours": _num(ours), "thesis": _num(thesis), "unit": unit}
+    if ci is not None:
+        out["ours_ci95"] = [float(ci[0]), float(ci[1])]
+    out.update(keys)
+    return out
+
+
+def _num(v):
+    if v is None:
+        return None
+    if isinstance(v, bool):
+        return int(v)
+    return float(v)
+
+
+def experiment(id_: str, title: str, rows: list, figures: list, notes: str = "") -> dict:
+    return {"id": id_, "title": title, "rows": rows, "figures": figures, "notes": notes}

@@ -1,0 +1,69 @@
+"""Write ``report.md``, a self-contained ``report.html`` and ``results.json``."""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from pathlib import Path
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def _keys(r: dict) -> str:
+    skip = {"quantity", "method", "ours", "ours_ci95", "thesis", "unit"}
+    return ", ".join(f"{k}={_fmt(v)}" for k, v in r.items() if k not in skip)
+
+
+def write_markdown(results: dict, path: Path, header: str) -> None:
+    out = [f"# stochmpc reproduction report\n\n{header}\n"]
+    for e in results["experiments"]:
+        out.append(f"## {e['id']}: {e['title']}\n")
+        out.append("| quantity | method | keys | ours | 95% CI | thesis | unit |\n|---|---|---|---|---|---|---|")
+        for r in e["rows"]:
+            ci = r.get("ours_ci95")
+            ci = f"[{ci[0]:.3g}, {ci[1]:.3g}]" if ci else ""
+            out.append(f"| {r['quantity']} | {_fmt(r['method'])} | {_keys(r)} | {_fmt(r['ours'])} | {ci} | "
+                       f"{_fmt(r['thesis'])} | {_fmt(r['unit'])} |")
+        if e.get("notes"):
+            out.append(f"\n{e['notes']}\n")
+        for f in e["figures"]:
+            out.append(f"![{f}]({f})\n")
+    path.write_text("\n".join(out))
+
+
+def write_html(results: dict, path: Path, header: str) -> None:
+    parts = ["<!doctype html><html><head><meta charset='utf-8'><title>stochmpc report</title><style>",
+             "body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-collapse:collapse}"
+             "td,th{border:1px solid #ccc;padding:3px 6px;font-size:13px}img{max-width:100%}</style></head><body>",
+             f"<h1>stochmpc reproduction report</h1><p>{html.escape(header)}</p>"]
+    for e in results["experiments"]:
+        parts.append(f"<h2>{html.escape(e['id'])}: {html.escape(e['title'])}</h2><table><tr><th>quantity</th>"
+                     "<th>method</th><th>keys</th><th>ours</th><th>95% CI</th><th>thesis</th><th>unit</th></tr>")
+        for r in e["rows"]:
+            ci = r.get("ours_ci95")
+            ci = f"[{ci[0]:.3g}, {ci[1]:.3g}]" if ci else ""
+            cells = [r["quantity"], _fmt(r["method"]), _keys(r), _fmt(r["ours"]), ci, _fmt(r["thesis"]), _fmt(r["unit"])]
+            parts.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
+        parts.append("</table>")
+        if e.get("notes"):
+            parts.append(f"<p>{html.escape(e['notes'])}</p>")
+        for f in e["figures"]:
+            data = base64.b64encode((path.parent / f).read_bytes()).decode()
+            parts.append(f"<p><img alt='{html.escape(f)}' src='data:image/png;base64,{data}'></p>")
+    parts.append("</body></html>")
+    path.write_text("".join(parts))
+
+
+def write_results(results: dict, out: Path, header: str) -> Path:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    write_markdown(results, out / "report.md", header)
+    write_html(results, out / "report.html", header)
+    return out / "report.html"
