@@ -90,9 +90,11 @@ def _cmd_methods(args) -> None:
 
 
 def _run_like(args, methods: list[str]) -> None:
-    from .cases import resolve_case
+    from .cases import get_method, resolve_case
     from .cases.runner import run_case
 
+    for m in methods:
+        get_method(m, "--methods" if args.command == "compare" else "--method")
     case = resolve_case(args.case)
     executor = _executor(args.scheduler)
     if args.workers is not None and args.workers < 1:

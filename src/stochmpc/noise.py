@@ -16,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import optimize, special, stats
+from scipy import optimize, special
 
 from ._checks import InputError, as_matrix, as_scalar, check_covariance
 
@@ -38,7 +38,7 @@ class ScalarLaw:
         """A point t with P(|Z| > t) <= eps."""
         raise NotImplementedError  # pragma: no cover
 
-    def negated(self) -> "ScalarLaw":
+    def negated(self) -> ScalarLaw:
         return self
 
 
@@ -199,7 +199,7 @@ class NoiseModel:
         """Per-component bound of |w_l| (``inf`` where unbounded); used by (2.21)."""
         return np.full(self.dim, np.inf)
 
-    def scaled(self, factor: float) -> "NoiseModel":
+    def scaled(self, factor: float) -> NoiseModel:
         """The same family with covariance ``factor * cov`` (W_bar of (3.23))."""
         raise NotImplementedError  # pragma: no cover
 

@@ -69,16 +69,16 @@ class Case:
     measurement_noise: NoiseModel | None = None
     raw: dict = field(default_factory=dict, repr=False)
 
-    def with_risk(self, kind: str, p: float) -> "Case":
+    def with_risk(self, kind: str, p: float) -> Case:
         """The same case with every ``kind`` constraint's p replaced (e.g. the p^x sweep of Table 3.1)."""
         p = check_probability("p", p)
         cons = tuple(dataclasses.replace(c, p=p) if c.kind == kind else c for c in self.constraints)
         return dataclasses.replace(self, constraints=cons)
 
-    def with_controller(self, **changes) -> "Case":
+    def with_controller(self, **changes) -> Case:
         return dataclasses.replace(self, controller=dataclasses.replace(self.controller, **changes))
 
-    def with_simulation(self, **changes) -> "Case":
+    def with_simulation(self, **changes) -> Case:
         return dataclasses.replace(self, simulation=dataclasses.replace(self.simulation, **changes))
 
 

@@ -54,7 +54,7 @@ def disturbance_feedback_error_maps(A, B, Bw, Theta, N) -> np.ndarray:
     ``Theta`` is the (N m) x (N n_w) strictly block-lower-triangular gain of (2.13).
     """
     A, B, Bw, N = _check(A, B, Bw, N)
-    n, m, nw = A.shape[0], B.shape[1], Bw.shape[1]
+    m, nw = B.shape[1], Bw.shape[1]
     Theta = as_matrix("Theta", Theta, N * m, N * nw)
     for i in range(N):
         if np.any(Theta[i * m:(i + 1) * m, i * nw:]):

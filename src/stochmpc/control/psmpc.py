@@ -269,7 +269,7 @@ class OptimisedGainPSMPC(_PSMPCBase):
 
     S1 needs no on-line variance term (§3.2.4): its gains are the offline minimisers of J_v
     with X_0 = 0 (``design.gains_s1``), so S1 is a QP. S2 is an SDP built once in cvxpy with
-    parameters (x_bar_{t|t-1}, X_{t|t-1}) and solved by SCS (tolerance 1e-7), Clarabel if SCS fails.
+    parameters (x_bar_{t|t-1}, X_{t|t-1}) and solved by Clarabel.
 
     The SDP uses the cost and LMIs in reduced form: with the P_i of (3.32), (3.34)-(3.36) are
     equivalent to J = J_m + sum tr(Q X_i) + tr(R U_i) + tr(S X_N) with (3.31) U_i >= G_i X_i^{-1} G_i'
@@ -280,7 +280,7 @@ class OptimisedGainPSMPC(_PSMPCBase):
 
     method = "psmpc"
 
-    SOLVERS = (("SCS", {"eps_abs": 1e-7, "eps_rel": 1e-7}), ("CLARABEL", {}))
+    SOLVERS = (("CLARABEL", {}),)
 
     def __init__(self, design: PSMPCDesign, constraints_from: int = 0):
         if design.variant != "optimised":
@@ -339,8 +339,8 @@ class OptimisedGainPSMPC(_PSMPCBase):
             if t + k < self.constraints_from:
                 relax[k, :] = 1e6
         self._p_relax.value = relax
-        # SCS at tight tolerances is ~4x faster than Clarabel here (measured in ``stochmpc bench``);
-        # Clarabel is the second try before the shifted candidate is used
+        # SCS is faster when it converges but often stops "inaccurate" at the tolerance this needs,
+        # so Clarabel (interior point, reliable status) is the solver; on failure the candidate is used
         for solver, options in self.SOLVERS:
             try:
                 self._sdp.solve(solver=solver, warm_start=True, **options)

@@ -87,7 +87,12 @@ class ParametricQP:
             v = -np.linalg.solve(self.H, f)
             return v, float(0.5 * v @ self.H @ v + f @ v), "optimal"
         if not self._ready:
-            self._model.setup(self.H, f, self.G, b, self._lower, np.zeros(self.G.shape[0], dtype=np.int32))
+            flag, _ = self._model.setup(self.H, f, self.G, b, self._lower, np.zeros(self.G.shape[0], dtype=np.int32))
+            if flag < 0:
+                # DAQP can detect infeasibility already in setup; it then keeps no workspace,
+                # so the next call sets up again
+                self.last_exitflag = int(flag)
+                return None, np.inf, "infeasible" if flag == EXIT_INFEASIBLE else "failed"
             self._ready = True
         else:
             self._model.update(f=f, bupper=b)

@@ -161,7 +161,7 @@ class PSMPCDesign:
         return out
 
     @classmethod
-    def from_dict(cls, data: dict) -> "PSMPCDesign":
+    def from_dict(cls, data: dict) -> PSMPCDesign:
         if data.get("format") != "stochmpc.PSMPCDesign/1":
             raise InputError("design", "not a stochmpc p-SMPC design document")
         kwargs = {}
@@ -189,7 +189,7 @@ class PSMPCDesign:
             path.write_text(json.dumps(data))
 
     @classmethod
-    def load(cls, path) -> "PSMPCDesign":
+    def load(cls, path) -> PSMPCDesign:
         path = Path(path)
         if path.suffix == ".npz":
             with np.load(path, allow_pickle=False) as z:

@@ -145,7 +145,8 @@ def exp_fig23(ctx: Context) -> dict:
     _plot_rules(ctx, table, ["open loop"], "fig-2.3.png", "Tightening, open-loop strategy (N = 10)")
     rows = [row("tightening q_i", table[("open loop", r)][i - 1], None, method=None, strategy="open loop", rule=r, i=i)
             for r in ("worst-case", "quantile", "Chebyshev") for i in (1, 5, 10)]
-    dominated = all(np.all(table[("open loop", "worst-case")] >= table[("open loop", r)]) for r in ("quantile", "Chebyshev"))
+    worst = table[("open loop", "worst-case")]
+    dominated = all(np.all(worst >= table[("open loop", r)]) for r in ("quantile", "Chebyshev"))
     rows.append(row("worst-case tightening exceeds both stochastic ones at every i (1 = yes)", dominated, True))
     return experiment("fig-2.3", "Constraint tightening, open-loop strategy", rows, ["fig-2.3.png"],
                       "Scalar system a = 0.6, W = 0.01, |w| <= 0.5 (truncated Gaussian), p = 0.2, N = 10. "
@@ -180,8 +181,8 @@ def exp_fig25(ctx: Context) -> dict:
     fig.savefig(ctx.out / "fig-2.5.png", dpi=110)
     plt.close(fig)
     rows = [row("quantile tightening at i = 10", table[(s, "quantile")][-1], None, strategy=s) for s in strategies]
-    ordered = bool(np.all(table[("time-varying state feedback", "quantile")] <= table[("fixed state feedback", "quantile")] + 1e-9)
-                   and np.all(table[("fixed state feedback", "quantile")] <= table[("open loop", "quantile")] + 1e-9))
+    tv, fixed, ol = (table[(s, "quantile")] for s in ("time-varying state feedback", "fixed state feedback", "open loop"))
+    ordered = bool(np.all(tv <= fixed + 1e-9) and np.all(fixed <= ol + 1e-9))
     rows.append(row("time-varying <= fixed gain <= open loop at every i (1 = yes)", ordered, True))
     return experiment("fig-2.5", "Constraint tightening: comparison of control strategies (quantiles)", rows,
                       ["fig-2.5.png"], "Time-varying state feedback is the variance-minimising (dead-beat) sequence.")

@@ -100,8 +100,9 @@ def exp_fig32(ctx: Context) -> dict:
         raise run
     rec = run.result.records[0]
     # re-run the first run's controller to label the strategy at each step
-    from ..sim.closed_loop import noise_sequence
     import numpy.random as npr
+
+    from ..sim.closed_loop import noise_sequence
 
     sc = run.result.scenario
     ctrl = sc.controller_factory()

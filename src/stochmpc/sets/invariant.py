@@ -69,7 +69,7 @@ def mrpi_outer_approximation(Phi, W: Polytope, epsilon: float = 1e-3, max_s: int
     E = np.vstack([np.eye(n), -np.eye(n)])
     Ms = np.eye(n)
     support_sum = np.zeros(2 * n)      # h_{F_s}(+-e_j)
-    for s in range(1, max_s + 1):
+    for s in range(1, max_s + 1):  # noqa: B007 - s is used after the loop
         support_sum += np.array([W.support(Ms.T @ e) for e in E])
         Ms = Phi @ Ms                   # Phi^s
         alpha = max(W.support(Ms.T @ row) / hi for row, hi in zip(W.H, W.h))

@@ -40,7 +40,7 @@ class Polytope:
 
     # ------------------------------------------------------------------ constructors
     @classmethod
-    def box(cls, lower, upper) -> "Polytope":
+    def box(cls, lower, upper) -> Polytope:
         """The box lower <= x <= upper."""
         lo, up = as_vector("lower", lower), as_vector("upper", upper)
         if lo.size != up.size or np.any(lo > up):
@@ -49,7 +49,7 @@ class Polytope:
         return cls(np.vstack([np.eye(n), -np.eye(n)]), np.concatenate([up, -lo]))
 
     @classmethod
-    def from_vertices(cls, V) -> "Polytope":
+    def from_vertices(cls, V) -> Polytope:
         """Convex hull of the rows of V (full-dimensional)."""
         V = as_matrix("V", V)
         if V.shape[1] == 1:
@@ -110,38 +110,38 @@ class Polytope:
         return float(np.min(self.h[keep] / norms[keep])) if keep.any() else np.inf
 
     # ------------------------------------------------------------------ operations
-    def intersect(self, other: "Polytope") -> "Polytope":
+    def intersect(self, other: Polytope) -> Polytope:
         """P intersected with Q."""
         return Polytope(np.vstack([self.H, other.H]), np.concatenate([self.h, other.h]))
 
-    def pontryagin_difference(self, other: "Polytope") -> "Polytope":
+    def pontryagin_difference(self, other: Polytope) -> Polytope:
         """P minus Q = {x : x + q in P for all q in Q}: h_i - h_Q(H_i) row by row."""
         shift = np.array([other.support(row) for row in self.H])
         return Polytope(self.H, self.h - shift)
 
-    def minkowski_sum(self, other: "Polytope") -> "Polytope":
+    def minkowski_sum(self, other: Polytope) -> Polytope:
         """P + Q via the hull of pairwise vertex sums (both bounded)."""
         Vp, Vq = self.vertices(), other.vertices()
         S = (Vp[:, None, :] + Vq[None, :, :]).reshape(-1, self.dim)
         return Polytope.from_vertices(S)
 
-    def linear_map(self, M) -> "Polytope":
+    def linear_map(self, M) -> Polytope:
         """{M x : x in P} for square M (exact through M^{-1} if invertible, else through vertices)."""
         M = as_matrix("M", M)
         if M.shape == (self.dim, self.dim) and abs(np.linalg.det(M)) > 1e-12:
             return Polytope(self.H @ np.linalg.inv(M), self.h)
         return Polytope.from_vertices(self.vertices() @ M.T)
 
-    def preimage(self, M) -> "Polytope":
+    def preimage(self, M) -> Polytope:
         """{x : M x in P}."""
         M = as_matrix("M", M, None, None)
         return Polytope(self.H @ M, self.h)
 
-    def scale(self, factor: float) -> "Polytope":
+    def scale(self, factor: float) -> Polytope:
         """factor * P for factor > 0."""
         return Polytope(self.H, self.h * factor)
 
-    def remove_redundancy(self) -> "Polytope":
+    def remove_redundancy(self) -> Polytope:
         """Drop rows implied by the others (one LP per row) and exact duplicates."""
         norms = np.linalg.norm(self.H, axis=1)
         keep = norms > 1e-14

@@ -1,0 +1,102 @@
+"""CLI and case files: exact exit codes and one-line errors naming the field."""
+
+import json
+
+import pytest
+
+from stochmpc.cli import main
+
+GOOD = """
+name = "my-plant"
+[system]
+A = [[1.2, 0.4], [0.0, 0.9]]
+B = [[0.0], [1.0]]
+[noise]
+distribution = "uniform"
+cov = [[0.01, 0.0], [0.0, 0.01]]
+[[constraints]]
+kind = "state"
+a = [1.0, 0.0]
+b = 1.0
+p = 0.2
+[[constraints]]
+kind = "input"
+lower = [-3.0]
+upper = [3.0]
+p = 0.1
+[controller]
+method = "psmpc-fixed"
+horizon = 6
+Q = 1.0
+R = 1.0
+tightening = "cantelli"
+[simulation]
+x0 = [0.5, 0.0]
+steps = 10
+runs = 6
+"""
+
+
+def _run(tmp_path, capsys, text, *extra):
+    path = tmp_path / "case.toml"
+    path.write_text(text)
+    code = main(["run", str(path), "--quiet", "--workers", "1", *extra])
+    return code, capsys.readouterr()
+
+
+def test_good_case_runs_and_writes_document(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    code, cap = _run(tmp_path, capsys, GOOD, "--json", str(out))
+    assert code == 0, cap.err
+    doc = json.loads(out.read_text())
+    assert doc["case"] == "my-plant" and doc["method"] == "psmpc-fixed" and len(doc["constraints"]) == 3
+
+
+@pytest.mark.parametrize("old,new,where", [
+    ('p = 0.2', 'p = 1.5', "constraints[0].p"),
+    ('cov = [[0.01, 0.0], [0.0, 0.01]]', 'cov = [[0.01, 0.02], [0.02, 0.01]]', "noise.cov"),
+    ('A = [[1.2, 0.4], [0.0, 0.9]]', 'A = [[1.2, 0.0], [0.0, 0.9]]', "system.B"),
+    ('B = [[0.0], [1.0]]', 'B = [[0.0, 1.0]]', "system.B"),
+    ('method = "psmpc-fixed"', 'method = "magic"', "controller.method"),
+    ('horizon = 6', 'horizon = 6\ncolour = "red"', "controller.colour"),
+    ('x0 = [0.5, 0.0]', 'x0 = [0.5]', "simulation.x0"),
+    ('b = 1.0', 'b = 0.001', "constraints[0].p"),
+])
+def test_bad_fields_exit_2_with_one_line(tmp_path, capsys, old, new, where):
+    code, cap = _run(tmp_path, capsys, GOOD.replace(old, new, 1))
+    assert code == 2
+    lines = cap.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {where}: "), cap.err
+
+
+def test_unknown_case_and_method(capsys):
+    assert main(["run", "nope"]) == 2
+    assert capsys.readouterr().err.startswith("error: CASE: ")
+    assert main(["compare", "academic", "--methods", "psmpc-fixed,foo", "--quiet"]) == 2
+    assert capsys.readouterr().err.startswith("error: --methods: unknown method 'foo'")
+
+
+def test_lists(capsys):
+    assert main(["cases"]) == 0
+    assert "academic" in capsys.readouterr().out
+    assert main(["methods"]) == 0
+    out = capsys.readouterr().out
+    assert "psmpc-fixed" in out and "psmpc " in out
+
+
+def test_compare_document(tmp_path, capsys):
+    out = tmp_path / "c.json"
+    code = main(["compare", "academic", "--methods", "psmpc-fixed", "--runs", "3", "--steps", "5", "--workers", "1",
+                 "--quiet", "--json", str(out)])
+    assert code == 0
+    doc = json.loads(out.read_text())
+    assert doc["case"] == "academic" and doc["results"][0]["method"] == "psmpc-fixed"
+
+
+def test_reproduce_chapter2_writes_report(tmp_path, capsys):
+    assert main(["reproduce", "2.3.1", "fig-2.6", "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "results.json").read_text())
+    ids = [e["id"] for e in res["experiments"]]
+    assert ids == ["2.3.1", "fig-2.6"]
+    assert (tmp_path / "report.md").exists() and (tmp_path / "fig-2.6.png").exists()
+    assert "data:image/png;base64" in (tmp_path / "report.html").read_text()

@@ -1,0 +1,76 @@
+"""Online p-SMPC: the S1/S2 logic on crafted states, fallback, infeasible start."""
+
+import numpy as np
+import pytest
+
+from stochmpc import FixedGainPSMPC, InfeasibleStart, OptimisedGainPSMPC, design_psmpc
+
+
+@pytest.fixture
+def fixed(academic):
+    system, noise, cons = academic
+    return system, design_psmpc(system, noise, cons, 1.0, 1.0, 5, tightening="quantile")
+
+
+def test_reset_when_measurement_is_admissible(fixed):
+    system, d = fixed
+    c = FixedGainPSMPC(d)
+    c.step(np.zeros(2))
+    c.step(np.array([0.01, -0.01]))
+    assert c.info.strategy == "reset" and not c.info.fallback
+
+
+def test_prediction_when_measurement_violates_constraint(fixed):
+    system, d = fixed
+    c = FixedGainPSMPC(d)
+    c.step(np.array([0.3, 0.0]))
+    x = np.array([0.7, 0.0])            # g'x = 0.7 > 0.5: S1 has no solution (k = 0 row)
+    u = c.step(x)
+    assert c.info.strategy == "predict"
+    prev_pred = c._prev
+    np.testing.assert_allclose(u, prev_pred.ubar0 + d.K @ (x - prev_pred.xbar0))   # (3.28)
+
+
+def test_infeasible_start_is_reported(fixed):
+    system, d = fixed
+    with pytest.raises(InfeasibleStart, match="^x0: "):
+        FixedGainPSMPC(d).step(np.array([-5.0, 60.0]))          # outside unless constraints_from = 1
+    FixedGainPSMPC(d, constraints_from=1).step(np.array([-5.0, 60.0]))
+
+
+def test_solver_failure_applies_shifted_candidate(fixed, monkeypatch):
+    system, d = fixed
+    c = FixedGainPSMPC(d)
+    c.step(np.array([0.3, 0.0]))
+    candidate = c._shifted_candidate()
+    real = c._qp.solve
+    monkeypatch.setattr(c._qp, "solve", lambda f, b: (None, np.inf, "failed"))
+    x = np.array([0.7, 0.0])
+    u = c.step(x)
+    assert c.info.fallback and c.info.strategy == "predict" and not c.info.infeasible
+    np.testing.assert_allclose(u, candidate.ubar0 + d.K @ (x - candidate.xbar0))
+    monkeypatch.setattr(c._qp, "solve", real)
+
+
+def test_s1_cost_comparison_prefers_cheaper_plan(fixed):
+    system, d = fixed
+    c = FixedGainPSMPC(d)
+    c.step(np.array([0.2, 0.1]))
+    cand = c._shifted_candidate()
+    c.step(cand.xbar0)                 # measurement equal to the prediction: S1 costs J_v less
+    assert c.info.strategy == "reset"
+
+
+def test_optimised_gains_step(double_integrator):
+    system, noise, cons = double_integrator
+    d = design_psmpc(system, noise, cons, 1e-3, 1.0, 6, variant="optimised", tightening="cantelli")
+    c = OptimisedGainPSMPC(d)
+    rng = np.random.default_rng(3)
+    x = np.array([4.2, -2.9, 0.4, -0.3])
+    seen = set()
+    for _ in range(15):
+        u = c.step(x)
+        seen.add(c.info.strategy)
+        assert not c.info.fallback and not c.info.infeasible
+        x = system.step(x, u, noise.sample(rng, 1)[0])
+    assert seen == {"reset", "predict"}

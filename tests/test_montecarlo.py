@@ -1,0 +1,91 @@
+"""Monte Carlo: determinism across executors, Clopper-Pearson, closed-loop promises."""
+
+import numpy as np
+import pytest
+
+from stochmpc import builtin_case, run_case
+from stochmpc.cases.spec import case_from_dict
+from stochmpc.sim import clopper_pearson
+
+
+def _strip_times(doc):
+    return {k: v for k, v in doc.items() if k != "step_time_ms"}
+
+
+def test_same_seed_same_document_whatever_the_workers():
+    case = builtin_case("academic")
+    a = run_case(case, runs=12, workers=1).document
+    b = run_case(case, runs=12, workers=2).document
+    assert _strip_times(a) == _strip_times(b)
+    c = run_case(case, runs=12, workers=1, seed=1).document
+    assert _strip_times(a) != _strip_times(c)
+
+
+def test_clopper_pearson_closed_forms():
+    lo, hi = clopper_pearson(0, 50)
+    assert lo == 0.0 and hi == pytest.approx(1 - 0.025 ** (1 / 50))
+    lo, hi = clopper_pearson(50, 50)
+    assert hi == 1.0 and lo == pytest.approx(0.025 ** (1 / 50))
+
+
+def test_document_has_the_contract_fields():
+    doc = run_case(builtin_case("academic"), runs=4, steps=6, workers=1).document
+    for key in ("case", "method", "runs", "steps", "seed", "constraints", "infeasible_steps", "fallback_steps",
+                "strategy_counts", "step_time_ms", "cost_mean", "input_abs_sum_mean", "mean_square_state"):
+        assert key in doc
+    row = doc["constraints"][0]
+    assert row["kind"] == "state" and row["p"] == 0.2 and len(row["violation_rate_by_step"]) == 6
+    assert set(doc["strategy_counts"]) == {"reset", "predict"}
+
+
+def _academic_with(noise: dict, tightening: str, runs: int = 600):
+    """The academic plant (x0 outside the feasible set, constraint from t = 1) with other noise."""
+    raw = dict(builtin_case("academic").raw)
+    raw["noise"] = noise
+    raw["controller"] = {**raw["controller"], "tightening": tightening}
+    raw["simulation"] = {**raw["simulation"], "runs": runs, "steps": 8}
+    return case_from_dict(raw)
+
+
+@pytest.mark.slow
+def test_cantelli_keeps_violations_below_p_with_non_gaussian_noise():
+    # uniform noise of the academic variance; the constraint binds at t = 1
+    run = run_case(_academic_with({"distribution": "uniform", "cov": [[1 / 144, 0], [0, 1 / 144]]}, "cantelli"),
+                   workers=2)
+    row = run.document["constraints"][0]
+    assert row["violation_rate_by_step"][1] <= row["p"]
+    assert row["violation_rate"] <= row["p"]
+    assert run.document["infeasible_steps"] == 0 and run.document["fallback_steps"] == 0
+
+
+@pytest.mark.slow
+def test_quantile_tightening_is_exact_at_the_binding_step_with_heavy_tails():
+    run = run_case(_academic_with({"distribution": "student-t", "df": 4, "cov": [[1 / 144, 0], [0, 1 / 144]]},
+                                  "quantile", runs=1500), workers=2)
+    row = run.document["constraints"][0]
+    k = round(row["violation_rate_by_step"][1] * 1500)
+    lo, hi = clopper_pearson(k, 1500, 0.99)
+    assert lo <= row["p"] <= hi + 1e-9        # violation at t = 1 is p, not less, not more
+    assert run.document["infeasible_steps"] == 0
+
+
+@pytest.mark.slow
+def test_unstable_plant_with_gaussian_noise_runs_5000_steps_without_infeasibility():
+    case = builtin_case("academic")
+    case = case.with_controller(tightening="gaussian")
+    case = case_from_dict({**case.raw, "noise": {"distribution": "gaussian", "cov": case.raw["noise"]["cov"]}})
+    run = run_case(case, runs=1, steps=5000, workers=1)
+    assert run.document["infeasible_steps"] == 0
+    assert run.document["fallback_steps"] == 0
+    # the long-run violation stays near p (Gaussian tightening is exact for Gaussian noise)
+    assert run.document["constraints"][0]["violation_rate"] <= 0.2 + 0.02
+
+
+@pytest.mark.slow
+def test_optimised_gains_closed_loop_respects_p():
+    case = builtin_case("double-integrator").with_risk("state", 0.2)
+    run = run_case(case, runs=4, steps=30, workers=2)
+    assert run.document["infeasible_steps"] == 0
+    for row in run.document["constraints"]:
+        assert row["violation_rate"] <= row["p"]
+    assert np.isfinite(run.document["cost_mean"])
