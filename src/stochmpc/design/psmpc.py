@@ -138,7 +138,8 @@ class PSMPCDesign:
         cert = self.theorem1()
         lines = [
             f"p-SMPC design ({self.variant} gains, {self.tightening} tightening), N = {self.N}",
-            f"  n = {self.n}, m = {self.m}, state constraints {len(self.state_bounds)}, input constraints {len(self.input_bounds)}",
+            f"  n = {self.n}, m = {self.m}, state constraints {len(self.state_bounds)}, "
+            f"input constraints {len(self.input_bounds)}",
             f"  K_bar = {np.array2string(self.K, precision=4)}",
             f"  spectral radius of A + B K_bar = {spectral_radius(self.Phi):.4f}",
             f"  terminal set: {self.terminal_H.shape[0]} half-spaces, inner radius {cert['sigma_bar']:.4g}",
