@@ -1,9 +1,9 @@
 """``stochmpc bench``: per-step latency of our controllers beside a cvxpy formulation of the same problem.
 
-For ``psmpc-fixed`` the reference is the reset problem S1 written in cvxpy with parameters
-(compiled once, DPP) and solved by the same QP solver family (OSQP via cvxpy if available,
-else Clarabel); for ``psmpc`` it is the full S1 + S2 step with S1 also in cvxpy. Timing is
-measured here, never in a pass/fail test.
+The reference is the same step written in cvxpy with parameters (compiled once, DPP): the
+reset QP S1 (OSQP if installed, else Clarabel) and, at the steps where our controller needed
+it, S2 (the same QP for ``psmpc-fixed``; the SDP through ``Problem.solve`` for ``psmpc``). The
+floor is one DAQP call on prebuilt data. Timing is measured here, never in a pass/fail test.
 """
 
 from __future__ import annotations
@@ -65,25 +65,54 @@ def cvxpy_reset_problem(design, constraints_from: int = 0):
     return solve, prob
 
 
-def _reference_times(design, states: np.ndarray) -> np.ndarray:
-    solve, _ = cvxpy_reset_problem(design)
-    solve(states[0])  # compile
+def _replay(scenario, steps: int, seed: int = 0):
+    """Run our controller once; return the states it saw and, per step, the S2 parameters if S2 was solved."""
+    ctrl = scenario.controller_factory()
+    w = noise_sequence(scenario.noise, np.random.SeedSequence(seed), steps)
+    x, visited = scenario.x0.copy(), []
+    for t in range(steps):
+        s2 = None
+        if ctrl._prev is not None:
+            cand = ctrl._shifted_candidate()
+            s1 = ctrl._solve_reset(x, t)
+            if s1 is None or s1.cost > cand.cost:
+                s2 = (cand, t)
+        visited.append((x.copy(), s2))
+        x = scenario.system.step(x, ctrl.step(x), w[t])
+    return ctrl, visited
+
+
+def _reference_times(design, scenario, steps: int) -> np.ndarray:
+    """The same step written in cvxpy (compiled once): S1 as a cvxpy QP, S2 (if needed) via ``Problem.solve``."""
+    solve_s1, _ = cvxpy_reset_problem(design)
+    ctrl, visited = _replay(scenario, steps)
+    solve_s1(visited[0][0])
+    sdp = getattr(ctrl, "_sdp", None)
     out = []
-    for s in states:
+    for x, s2 in visited:
         t0 = time.perf_counter()
-        solve(s)
+        solve_s1(x)
+        if s2 is not None:
+            cand, t = s2
+            if sdp is not None:
+                ctrl._p_xbar0.value, ctrl._p_X0.value = cand.xbar0, 0.5 * (cand.X0 + cand.X0.T)
+                sdp.solve(solver="CLARABEL")
+            else:
+                solve_s1(cand.xbar0)   # fixed gains: S2 is the same QP from another vector
         out.append(time.perf_counter() - t0)
     return np.array(out)
 
 
-def _states_visited(scenario, steps: int) -> np.ndarray:
-    ctrl = scenario.controller_factory()
-    w = noise_sequence(scenario.noise, np.random.SeedSequence(0), steps)
-    x, xs = scenario.x0.copy(), []
-    for t in range(steps):
-        xs.append(x.copy())
-        x = scenario.system.step(x, ctrl.step(x), w[t])
-    return np.array(xs)
+def _solver_floor(scenario, steps: int) -> np.ndarray:
+    """One DAQP call on prebuilt data per step (the S1 QP): what no implementation can beat."""
+    ctrl, visited = _replay(scenario, steps)
+    out = []
+    for x, _ in visited:
+        f, b = ctrl._F @ x, ctrl._rhs(x, 0, 10**9)
+        t0 = time.perf_counter()
+        ctrl._qp.solve(f, b)
+        out.append(time.perf_counter() - t0)
+    return np.array(out)
 
 
 def _stats(t: np.ndarray) -> dict:
@@ -99,15 +128,17 @@ def run_bench(json_path=None, quick: bool = False) -> dict:
         design, scenario = scenario_for(case, method)
         reps = 5 if quick else 25
         ours = np.concatenate([_closed_loop_times(scenario, steps, seed) for seed in range(reps)])
-        states = _states_visited(scenario, steps)
-        ref = np.concatenate([_reference_times(design, states) for _ in range(1 if quick else 3)])
-        entry = {"method": method, "case": case_name, "ours": _stats(ours), "cvxpy_s1_compiled_once": _stats(ref),
-                 "speedup_median": float(np.median(ref) / np.median(ours)),
+        ref = np.concatenate([_reference_times(design, scenario, steps) for _ in range(1 if quick else 3)])
+        floor = np.concatenate([_solver_floor(scenario, steps) for _ in range(reps)])
+        entry = {"method": method, "case": case_name, "ours": _stats(ours), "cvxpy_compiled_once": _stats(ref),
+                 "solver_floor_daqp_s1": _stats(floor),
+                 "speedup_vs_cvxpy": float(np.median(ref) / np.median(ours)),
+                 "ratio_to_floor": float(np.median(ours) / np.median(floor)),
                  "thesis_s": THESIS_S.get((method, case_name))}
         entries.append(entry)
-        print(f"{method:12s} {case_name:18s} ours median {entry['ours']['median_ms']:8.3f} ms  p95 "
-              f"{entry['ours']['p95_ms']:8.3f} ms | cvxpy (S1, compiled once) median "
-              f"{entry['cvxpy_s1_compiled_once']['median_ms']:8.3f} ms | ratio {entry['speedup_median']:6.1f}x"
+        print(f"{method:12s} {case_name:18s} ours {entry['ours']['median_ms']:8.3f} ms (p95 "
+              f"{entry['ours']['p95_ms']:7.3f}) | cvxpy compiled once {entry['cvxpy_compiled_once']['median_ms']:8.3f} ms"
+              f" -> {entry['speedup_vs_cvxpy']:5.1f}x | DAQP floor {entry['solver_floor_daqp_s1']['median_ms']:.3f} ms"
               + (f" | thesis {entry['thesis_s'] * 1e3:.0f} ms" if entry["thesis_s"] else ""))
     doc = {"machine": platform.machine(), "python": platform.python_version(), "entries": entries}
     if json_path:

@@ -280,8 +280,6 @@ class OptimisedGainPSMPC(_PSMPCBase):
 
     method = "psmpc"
 
-    SOLVERS = (("CLARABEL", {}),)
-
     def __init__(self, design: PSMPCDesign, constraints_from: int = 0):
         if design.variant != "optimised":
             raise InputError("design", "psmpc needs a design with variant='optimised'")
@@ -298,39 +296,77 @@ class OptimisedGainPSMPC(_PSMPCBase):
         nr = len(d.state_bounds)
         self._p_relax = cp.Parameter((N, max(nr, 1)), nonneg=True)
         ubar = cp.Variable((N, m))
-        xbar = cp.Variable((N + 1, n))
         X = [self._p_X0] + [cp.Variable((n, n), symmetric=True) for _ in range(N)]
         G = [cp.Variable((m, n)) for _ in range(N)]
         U = [cp.Variable((m, m), symmetric=True) for _ in range(N)]
-        cons = [xbar[0] == self._p_xbar0]
+        # the mean (3.16a) is condensed: x_bar_k = A^k x_bar_0 + sum_j A^{k-1-j} B u_bar_j (no equality rows)
+        xbar = [self._p_xbar0]
+        for k in range(N):
+            xbar.append(d.A @ xbar[k] + d.B @ ubar[k])
+        cons = []
         cost = 0
         for k in range(N):
-            cons.append(xbar[k + 1] == d.A @ xbar[k] + d.B @ ubar[k])
             M = d.A @ X[k] + d.B @ G[k]
             cons.append(cp.bmat([[X[k + 1] - self._Wx, M], [M.T, X[k]]]) >> 0)          # (3.30)
             cons.append(cp.bmat([[U[k], G[k]], [G[k].T, X[k]]]) >> 0)                      # (3.31)
-            if k >= 1:
-                for r, b in enumerate(d.state_rows):                                        # (3.10)
-                    cons.append(b @ xbar[k] <= d.state_offset[r] - d.state_slope[r] * (b @ X[k] @ b)
-                                + self._p_relax[k, r])
-            for s, c in enumerate(d.input_rows):                                            # (3.13)
-                cons.append(c @ ubar[k] <= d.input_offset[s] - d.input_slope[s] * (c @ U[k] @ c))
-            cost += cp.quad_form(xbar[k], d.Q) + cp.quad_form(ubar[k], d.R)
+            if k >= 1 and nr:                                                               # (3.10)
+                quad = cp.hstack([b @ X[k] @ b for b in d.state_rows])
+                cons.append(d.state_rows @ xbar[k] <= d.state_offset - cp.multiply(d.state_slope, quad)
+                            + self._p_relax[k, :nr])
+            if len(d.input_rows):                                                           # (3.13)
+                quad = cp.hstack([c @ U[k] @ c for c in d.input_rows])
+                cons.append(d.input_rows @ ubar[k] <= d.input_offset - cp.multiply(d.input_slope, quad))
             cost += cp.trace(d.Q @ X[k]) + cp.trace(d.R @ U[k])
         if len(d.terminal_h):
             cons.append(d.terminal_H @ xbar[N] <= d.terminal_h)                              # (3.20)
         cons.append(d.Xbar - X[N] >> 0)                                                      # (3.21)
-        cost += cp.quad_form(xbar[N], d.S) + cp.trace(d.S @ X[N])
+        # J_m (3.18) as one quadratic form in u_bar: x_bar_0 enters only linearly (and a constant)
+        H, F, Y = self._mean_cost_in_ubar()
+        u = cp.vec(ubar.T, order="F")
+        cost += 0.5 * cp.quad_form(u, H) + (F @ self._p_xbar0) @ u
+        cost += cp.trace(d.S @ X[N])
         self._sdp = cp.Problem(cp.Minimize(cost), cons)
-        self._sdp_vars = (ubar, xbar, X, G)
+        self._sdp_vars = (ubar, X, G)
         self._p_relax.value = np.zeros(self._p_relax.shape)
         self._p_xbar0.value = np.zeros(n)
         self._p_X0.value = self._Wx.copy()
-        self._sdp.is_dcp(dpp=True)
+        if not self._sdp.is_dcp(dpp=True):  # pragma: no cover - a construction error, not a user error
+            raise RuntimeError("the S2 problem is not DPP")
+        self._Ymean = Y
 
-    def _solve_predict(self, candidate: Plan, t: int) -> Plan | None:
+    def _mean_cost_in_ubar(self):
+        """J_m = 0.5 u'Hu + (F x0)'u + x0'Y x0 with u = vec(u_bar_0..u_bar_{N-1}) and x_bar from A (not Phi)."""
+        d = self.design
+        pred = prediction_matrices(d.A, d.B, np.zeros((d.m, d.n)), d.N)
+        return condensed_cost(pred, d.Q, d.R, d.S)
+
+    def _solve_sdp(self) -> bool:
+        """Solve S2 on Clarabel from cvxpy's compiled parametric program; True if optimal.
+
+        ``get_problem_data`` on a DPP problem only re-applies the parameters (set-up once,
+        update vectors); the solution is unpacked without dual variables, which we do not use.
+        Any incompatibility with cvxpy's internals falls back to ``Problem.solve``.
+        """
         import cvxpy as cp
 
+        try:
+            data, chain, inv = self._sdp.get_problem_data(cp.CLARABEL)
+            raw = chain.reductions[-1].solve_via_data(data, False, False, {})
+            for item in inv:
+                if getattr(item, "solver_options", ()) is None:
+                    item.solver_options = {}
+            primal = _PrimalOnly(raw.x, raw.s, raw.status, raw.solve_time, raw.iterations, raw.obj_val)
+            self._sdp.unpack_results(primal, chain, inv)
+        except cp.error.SolverError:
+            return False
+        except Exception:  # noqa: BLE001 - internals changed: take the public path
+            try:
+                self._sdp.solve(solver=cp.CLARABEL)
+            except cp.error.SolverError:
+                return False
+        return self._sdp.status == cp.OPTIMAL
+
+    def _solve_predict(self, candidate: Plan, t: int) -> Plan | None:
         d = self.design
         self._p_xbar0.value = candidate.xbar0
         self._p_X0.value = 0.5 * (candidate.X0 + candidate.X0.T)
@@ -339,22 +375,22 @@ class OptimisedGainPSMPC(_PSMPCBase):
             if t + k < self.constraints_from:
                 relax[k, :] = 1e6
         self._p_relax.value = relax
-        # SCS is faster when it converges but often stops "inaccurate" at the tolerance this needs,
-        # so Clarabel (interior point, reliable status) is the solver; on failure the candidate is used
-        for solver, options in self.SOLVERS:
-            try:
-                self._sdp.solve(solver=solver, warm_start=True, **options)
-            except cp.error.SolverError:
-                continue
-            if self._sdp.status == cp.OPTIMAL:
-                break
-        else:
+        if not self._solve_sdp():
             return None
-        ubar, _, X, G = self._sdp_vars
+        ubar, X, G = self._sdp_vars
         gains = np.array([G[k].value @ np.linalg.pinv(X[k].value if k else candidate.X0, hermitian=True)
                           for k in range(d.N)])
-        return Plan(candidate.xbar0, candidate.X0, np.array(ubar.value), gains, float(self._sdp.value),
-                    "predict", candidate.accumulated)
+        ubar = np.array(ubar.value)
+        cost = self._mean_cost(candidate.xbar0, ubar) + self._variance_cost(candidate.X0, gains)
+        return Plan(candidate.xbar0, candidate.X0, ubar, gains, cost, "predict", candidate.accumulated)
+
+
+class _PrimalOnly:
+    """A Clarabel solution without duals, for cvxpy's inverse reductions (we read primal values only)."""
+
+    def __init__(self, x, s, status, solve_time, iterations, obj_val):
+        self.x, self.s, self.z = x, s, None
+        self.status, self.solve_time, self.iterations, self.obj_val = status, solve_time, iterations, obj_val
 
 
 def make_psmpc_controller(design: PSMPCDesign, constraints_from: int = 0):
