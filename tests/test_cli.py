@@ -100,3 +100,33 @@ def test_reproduce_chapter2_writes_report(tmp_path, capsys):
     assert ids == ["2.3.1", "fig-2.6"]
     assert (tmp_path / "report.md").exists() and (tmp_path / "fig-2.6.png").exists()
     assert "data:image/png;base64" in (tmp_path / "report.html").read_text()
+
+
+def test_plot_is_written(tmp_path, capsys):
+    png = tmp_path / "runs.png"
+    assert main(["run", "academic", "--runs", "3", "--steps", "6", "--workers", "1", "--quiet", "--plot", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_unknown_experiment_and_bad_option(capsys):
+    assert main(["reproduce", "fig-9.9"]) == 2
+    assert capsys.readouterr().err.startswith("error: EXPERIMENT: unknown experiment 'fig-9.9'")
+    with pytest.raises(SystemExit) as exc:
+        main(["run", "academic", "--runs", "many"])
+    assert exc.value.code == 2
+    assert capsys.readouterr().err.startswith("error: --runs: invalid int value")
+
+
+def test_bad_runs_and_workers_are_named(capsys):
+    assert main(["run", "academic", "--runs", "0", "--quiet"]) == 2
+    assert capsys.readouterr().err.startswith("error: --runs: must be >= 1")
+    assert main(["run", "academic", "--workers", "0", "--quiet"]) == 2
+    assert capsys.readouterr().err.startswith("error: --workers: must be >= 1")
+
+
+def test_invalid_toml_is_one_line(tmp_path, capsys):
+    path = tmp_path / "broken.toml"
+    path.write_text("name = \n")
+    assert main(["run", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: broken.toml: not valid TOML") and err.count("\n") == 1

@@ -1,0 +1,54 @@
+"""Noise models and the plant: the covariance promised is the covariance drawn; Hautus test."""
+
+import numpy as np
+import pytest
+
+from stochmpc import LinearSystem, make_noise
+from stochmpc.noise import truncated_normal_sigma
+
+
+@pytest.mark.parametrize("dist,kw", [("gaussian", {}), ("uniform", {}), ("triangular", {}),
+                                     ("truncated-gaussian", {"bound": 0.5}), ("student-t", {"df": 6})])
+def test_sample_covariance_is_cov(dist, kw):
+    cov = np.diag([0.02, 0.05])
+    if dist in ("gaussian", "student-t"):
+        cov = np.array([[0.02, 0.01], [0.01, 0.05]])
+    noise = make_noise(dist, cov, **kw)
+    w = noise.sample(np.random.default_rng(0), 400_000)
+    np.testing.assert_allclose(np.cov(w.T), cov, rtol=0.03, atol=2e-4)
+    assert np.all(np.abs(w.mean(axis=0)) < 3e-3)
+    if np.isfinite(noise.bound):
+        assert np.abs(w).max() <= noise.bound + 1e-12
+
+
+def test_truncated_sigma_gives_the_requested_variance():
+    sigma = truncated_normal_sigma(1 / 144, 0.2236)
+    noise = make_noise("truncated-gaussian", [[1 / 144]], bound=0.2236)
+    assert sigma > 1 / 12
+    assert noise.laws[0].std ** 2 == pytest.approx(1 / 144, rel=1e-10)
+
+
+def test_inconsistent_and_impossible_noise_is_named():
+    with pytest.raises(ValueError, match="^bound: 0.9 is inconsistent with cov for uniform noise"):
+        make_noise("uniform", [[1 / 3]], bound=0.9)
+    with pytest.raises(ValueError, match="^bound: a truncated Gaussian"):
+        make_noise("truncated-gaussian", [[1.0]], bound=1.0)
+    with pytest.raises(ValueError, match="^cov: must be diagonal for triangular noise"):
+        make_noise("triangular", [[1.0, 0.1], [0.1, 1.0]])
+    with pytest.raises(ValueError, match="^df: must be > 2"):
+        make_noise("student-t", [[1.0]], df=2)
+
+
+def test_empirical_noise_is_centred_and_resampled():
+    samples = np.random.default_rng(0).exponential(1.0, (500, 1))
+    noise = make_noise("empirical", samples=samples)
+    w = noise.sample(np.random.default_rng(1), 10)
+    assert set(np.round(w.ravel(), 12)) <= set(np.round(noise.samples.ravel(), 12))
+    assert abs(noise.samples.mean()) < 1e-12
+
+
+def test_hautus_stabilisability():
+    assert LinearSystem([[1.2, 0], [0, 0.5]], [[1.0], [0.0]]).is_stabilisable()
+    assert not LinearSystem([[1.2, 0], [0, 0.5]], [[0.0], [1.0]]).is_stabilisable()
+    with pytest.raises(ValueError, match="^B: must have 2 row"):
+        LinearSystem([[1.0, 0], [0, 1.0]], [[1.0]])
