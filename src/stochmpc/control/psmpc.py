@@ -89,16 +89,17 @@ class _PSMPCBase:
         self._G = np.array(G).reshape(-1, nv)
         self._E = np.array(E).reshape(-1, d.n)
         self._kinds = kinds
+        # right-hand sides for every initial accumulation J0: row k of the table at min(J0 + k, last)
         last = d.state_rhs.shape[0] - 1
+        J0 = np.arange(last + 1)[:, None]
         tables = []
-        for J0 in range(last + 1):
-            b = np.empty(len(kinds))
-            for row, (typ, k, i) in enumerate(kinds):
-                J = min(J0 + k, last)
-                b[row] = (d.state_rhs[J, i] if typ == "state" else
-                          d.input_rhs[J, i] if typ == "input" else d.terminal_h[i])
-            tables.append(b)
-        self._b_tables = np.array(tables).reshape(last + 1, len(kinds))
+        for typ, source in (("state", d.state_rhs), ("input", d.input_rhs)):
+            ks = np.array([k for t, k, _ in kinds if t == typ], dtype=int)
+            idx = np.array([i for t, _, i in kinds if t == typ], dtype=int)
+            tables.append(source[np.minimum(J0 + ks[None, :], last), idx[None, :]] if ks.size
+                          else np.zeros((last + 1, 0)))
+        tables.append(np.repeat(d.terminal_h[None, :], last + 1, axis=0))
+        self._b_tables = np.ascontiguousarray(np.hstack(tables))
         self._state_step = np.array([k if typ == "state" else -1 for typ, k, _ in kinds])
 
     def _rhs(self, xbar0: np.ndarray, J0: int, t: int) -> np.ndarray:

@@ -82,7 +82,6 @@ class ParametricQP:
 
     def solve(self, f: np.ndarray, b: np.ndarray):
         """Return (v, value of 0.5 v'Hv + f'v, status) with status in {"optimal", "infeasible", "failed"}."""
-        b = np.minimum(b, INF)
         if self.G.shape[0] == 0:
             v = -np.linalg.solve(self.H, f)
             return v, float(0.5 * v @ self.H @ v + f @ v), "optimal"
@@ -101,7 +100,7 @@ class ParametricQP:
         if flag in EXIT_OPTIMAL:
             v = np.asarray(v, dtype=float)
             # never trust a solution that does not satisfy the problem's own constraints
-            if np.all(self.G @ v <= b + 1e-6 * np.maximum(1.0, np.abs(b))):
+            if (self.G @ v <= b + 1e-6 * np.maximum(1.0, np.abs(b))).all():
                 return v, float(fval), "optimal"
             return v, float(fval), "failed"
         if flag == EXIT_INFEASIBLE:

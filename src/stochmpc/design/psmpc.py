@@ -6,6 +6,24 @@ tightening tables of (3.9)/(3.12) (fixed gains) or the linear forms (3.10)/(3.13
 gains), the terminal set X_f of (3.20)/(3.22) meeting (3.25a)/(3.25b), and the variance cost
 J_v (3.19) of every initialisation the controller can be in. The result is an immutable
 :class:`PSMPCDesign` that can be printed, inspected and saved without pickle.
+
+Choices where the thesis is silent, and departures:
+
+* With K_t = K_bar the covariance is not a decision: after J steps of noise since the last
+  reset, X_t = X^{(J)} = sum_{i<J} Phi^i Bw W Bw' Phi'^i exactly. The tightening of (3.9)/(3.12)
+  is therefore tabulated in J once, and the on-line problem only picks a row.
+* For ``tightening="quantile"`` row J holds the (1-p)-quantile (2.22) of sum_{i<J} r' Phi^i Bw w_i,
+  the error after J independent steps. Like the thesis, it ignores that the reset times
+  themselves depend on the noise.
+* Each table is made non-decreasing in J (running maximum), and the terminal tightening is at
+  least its last row. The shifted plan of §3.4.1 then stays admissible for every noise law.
+  For symmetric unimodal laws the quantiles are already non-decreasing, so nothing changes;
+  empirical laws may need it.
+* The terminal tightening (3.25) at W_bar = scale * W uses the same rule: f sqrt(r' X_bar r), or
+  the stationary quantile of the noise scaled by sqrt(scale) (Remark 3, nonlinear form).
+* (3.25b) is printed with f(p^u) where (3.13) and the proof of §3.4.1 need f(p^u)^2; we use the square.
+* The offline S1 gains of the optimised variant are the J_v minimisers, i.e. the finite-horizon
+  LQ gains from P_N = S. When K_bar is the LQ gain (the default) they all equal K_bar.
 """
 
 from __future__ import annotations

@@ -8,6 +8,7 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
 
 
 @dataclass
@@ -42,3 +43,17 @@ def _num(v):
 
 def experiment(id_: str, title: str, rows: list, figures: list, notes: str = "") -> dict:
     return {"id": id_, "title": title, "rows": rows, "figures": figures, "notes": notes}
+
+
+def save_figure(fig, path) -> None:
+    """Lay out, write (PNG, 110 dpi) and release a figure."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def finish_axes(ax, xlabel: str, ylabel: str) -> None:
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.legend()
+    ax.grid(alpha=0.3)

@@ -22,7 +22,7 @@ from ..chance import (
 )
 from ..model import lqr_gain
 from ..noise import GaussianNoise, TruncatedGaussianNoise, UniformNoise
-from .base import Context, experiment, row
+from .base import Context, experiment, finish_axes, row, save_figure
 
 A_231 = 0.9
 THESIS_231 = {"uniform": (3, 0.0172), "triangular": (18, 0.0029), "truncated-gaussian": (25, 0.0021)}
@@ -77,13 +77,8 @@ def exp_fig21(ctx: Context) -> dict:
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(p, fc, "-", label="sqrt((1-p)/p)  (Cantelli)")
     ax.plot(p, fg, ":", label="N^-1(1-p)  (Gaussian)")
-    ax.set_xlabel("p")
-    ax.set_ylabel("f(1-p)")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(ctx.out / "fig-2.1.png", dpi=110)
-    plt.close(fig)
+    finish_axes(ax, "p", "f(1-p)")
+    save_figure(fig, ctx.out / "fig-2.1.png")
     rows = []
     for x in (0.05, 0.1, 0.2, 0.3, 0.4):
         rows.append(row("f(1-p), Cantelli", f_cantelli(x), None, p=x))
@@ -130,14 +125,9 @@ def _plot_rules(ctx, table, strategies, name, title):
         for r, style in (("worst-case", "s-"), ("quantile", "o-"), ("Chebyshev", "^-")):
             ax.plot(i, table[(s, r)], style, label=r)
         ax.set_title(s)
-        ax.set_xlabel("prediction step i")
-        ax.set_ylabel("tightening q_i")
-        ax.legend()
-        ax.grid(alpha=0.3)
+        finish_axes(ax, "prediction step i", "tightening q_i")
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(ctx.out / name, dpi=110)
-    plt.close(fig)
+    save_figure(fig, ctx.out / name)
 
 
 def exp_fig23(ctx: Context) -> dict:
@@ -173,13 +163,8 @@ def exp_fig25(ctx: Context) -> dict:
     i = np.arange(1, N_232 + 1)
     for s, style in zip(strategies, ("s-", "o-", "x--", "^-")):
         ax.plot(i, table[(s, "quantile")], style, label=s)
-    ax.set_xlabel("prediction step i")
-    ax.set_ylabel("quantile tightening (2.22)")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(ctx.out / "fig-2.5.png", dpi=110)
-    plt.close(fig)
+    finish_axes(ax, "prediction step i", "quantile tightening (2.22)")
+    save_figure(fig, ctx.out / "fig-2.5.png")
     rows = [row("quantile tightening at i = 10", table[(s, "quantile")][-1], None, strategy=s) for s in strategies]
     tv, fixed, ol = (table[(s, "quantile")] for s in ("time-varying state feedback", "fixed state feedback", "open loop"))
     ordered = bool(np.all(tv <= fixed + 1e-9) and np.all(fixed <= ol + 1e-9))
@@ -204,9 +189,7 @@ def exp_fig26(ctx: Context) -> dict:
     ax.set_xlabel("x_bar")
     ax.set_ylabel("y_bar")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(ctx.out / "fig-2.6.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, ctx.out / "fig-2.6.png")
     joint_diag = diagonal_point_joint(p_viol)
     indiv_diag = float(-special.ndtri(p_viol / 2))
     inside = bool(np.all(env[:, 1] >= joint_boundary_gaussian(p_viol, env[:, 0]) - 1e-9))

@@ -9,7 +9,7 @@ from .._checks import InputError
 from ..cases import builtin_case
 from ..cases.runner import run_case
 from ..sim.stats import clopper_pearson
-from .base import Context, experiment, row
+from .base import Context, experiment, row, save_figure
 
 PX_VALUES = (0.01, 0.1, 0.2, 0.5)
 THESIS_TABLE31 = {0.01: 0.0, 0.2: 0.034, 0.5: 0.097}
@@ -86,9 +86,7 @@ def exp_fig31(ctx: Context) -> dict:
     axes[1].set_xlabel("t")
     axes[1].set_ylabel("mean squared distance from origin")
     axes[1].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(ctx.out / "fig-3.1.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, ctx.out / "fig-3.1.png")
     return experiment("fig-3.1", "p-SMPC on the double integrator for several p^x", rows, ["fig-3.1.png"],
                       "The thesis shows these results graphically. p^x = 0.01 has no design with the linearised "
                       "terminal conditions (3.25a) at epsilon = 0.2 (see table-3.1), so its curve is absent.")
@@ -127,9 +125,7 @@ def exp_fig32(ctx: Context) -> dict:
     axes[1].step(range(sc.steps), pred.astype(int), where="post")
     axes[1].set_yticks([0, 1], ["S1 reset", "S2 predict"])
     axes[1].set_xlabel("t")
-    fig.tight_layout()
-    fig.savefig(ctx.out / "fig-3.2.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, ctx.out / "fig-3.2.png")
     near = float(margin[pred].mean()) if pred.any() else float("nan")
     far = float(margin[~pred].mean()) if (~pred).any() else float("nan")
     tot = run.result.totals()
