@@ -101,9 +101,13 @@ def _run_like(args, methods: list[str]) -> None:
         raise InputError("--workers", f"must be >= 1, got {args.workers}")
     keep = 100 if args.plot else 0
     runs = []
-    for m in methods:
-        runs.append(run_case(case, m, runs=args.runs, steps=args.steps, seed=args.seed, workers=args.workers,
-                             executor=executor, progress=_progress_wanted(args), keep_trajectories=keep))
+    try:
+        for m in methods:
+            runs.append(run_case(case, m, runs=args.runs, steps=args.steps, seed=args.seed, workers=args.workers,
+                                 executor=executor, progress=_progress_wanted(args), keep_trajectories=keep))
+    finally:
+        if executor is not None:
+            executor.close()
     print(format_table([r.document for r in runs]))
     if args.json:
         doc = runs[0].document if args.command == "run" else {"case": case.name, "results": [r.document for r in runs]}
@@ -148,8 +152,13 @@ def format_table(docs: list[dict]) -> str:
 def _cmd_reproduce(args) -> None:
     from .experiments import reproduce
 
-    report = reproduce(args.experiments, quick=args.quick, out=args.out, workers=args.workers,
-                       executor=_executor(args.scheduler), progress=_progress_wanted(args))
+    executor = _executor(args.scheduler)
+    try:
+        report = reproduce(args.experiments, quick=args.quick, out=args.out, workers=args.workers,
+                           executor=executor, progress=_progress_wanted(args))
+    finally:
+        if executor is not None:
+            executor.close()
     print(f"report written to {report}")
 
 

@@ -341,7 +341,11 @@ class OptimisedGainPSMPC(_PSMPCBase):
         pred = prediction_matrices(d.A, d.B, np.zeros((d.m, d.n)), d.N)
         return condensed_cost(pred, d.Q, d.R, d.S)
 
-    def _solve_sdp(self) -> bool:
+    # first try: no iterative refinement (about 20 % faster here, same optimum); every plan is then
+    # checked exactly, and a plan that fails the check is re-solved with Clarabel's defaults
+    ATTEMPTS = ({"iterative_refinement_enable": False}, {})
+
+    def _solve_sdp(self, options: dict) -> bool:
         """Solve S2 on Clarabel from cvxpy's compiled parametric program; True if optimal.
 
         ``get_problem_data`` on a DPP problem only re-applies the parameters (set-up once,
@@ -352,7 +356,7 @@ class OptimisedGainPSMPC(_PSMPCBase):
 
         try:
             data, chain, inv = self._sdp.get_problem_data(cp.CLARABEL)
-            raw = chain.reductions[-1].solve_via_data(data, False, False, {})
+            raw = chain.reductions[-1].solve_via_data(data, False, False, dict(options))
             for item in inv:
                 if getattr(item, "solver_options", ()) is None:
                     item.solver_options = {}
@@ -362,7 +366,7 @@ class OptimisedGainPSMPC(_PSMPCBase):
             return False
         except Exception:  # noqa: BLE001 - internals changed: take the public path
             try:
-                self._sdp.solve(solver=cp.CLARABEL)
+                self._sdp.solve(solver=cp.CLARABEL, **options)
             except cp.error.SolverError:
                 return False
         return self._sdp.status == cp.OPTIMAL
@@ -376,14 +380,44 @@ class OptimisedGainPSMPC(_PSMPCBase):
             if t + k < self.constraints_from:
                 relax[k, :] = 1e6
         self._p_relax.value = relax
-        if not self._solve_sdp():
-            return None
-        ubar, X, G = self._sdp_vars
-        gains = np.array([G[k].value @ np.linalg.pinv(X[k].value if k else candidate.X0, hermitian=True)
-                          for k in range(d.N)])
-        ubar = np.array(ubar.value)
-        cost = self._mean_cost(candidate.xbar0, ubar) + self._variance_cost(candidate.X0, gains)
-        return Plan(candidate.xbar0, candidate.X0, ubar, gains, cost, "predict", candidate.accumulated)
+        for options in self.ATTEMPTS:
+            if not self._solve_sdp(options):
+                continue
+            ubar, X, G = self._sdp_vars
+            gains = np.array([G[k].value @ np.linalg.pinv(X[k].value if k else candidate.X0, hermitian=True)
+                              for k in range(d.N)])
+            ubar = np.array(ubar.value)
+            plan = Plan(candidate.xbar0, candidate.X0, ubar, gains, 0.0, "predict", candidate.accumulated)
+            if self._admissible(plan, t):
+                plan.cost = self._mean_cost(candidate.xbar0, ubar) + self._variance_cost(candidate.X0, gains)
+                return plan
+        return None
+
+    def _admissible(self, plan: Plan, t: int, tol: float = 1e-6) -> bool:
+        """Check a plan on its exact mean and covariance, (3.16a)/(3.16b) with its own gains.
+
+        The exact covariances are dominated by the SDP's X_k and U_k (the LMIs (3.30)/(3.31) are
+        relaxations in that direction), so this is a valid, slightly looser check of (3.10),
+        (3.13), (3.20) and (3.21); it guards against inaccurate solver output.
+        """
+        d = self.design
+        x, X = plan.xbar0, plan.X0
+        for k in range(d.N):
+            K, u = plan.gains[k], plan.ubar[k]
+            if k >= 1 and t + k >= self.constraints_from and len(d.state_rows):
+                rhs = d.state_offset - d.state_slope * np.einsum("ri,ij,rj->r", d.state_rows, X, d.state_rows)
+                if np.any(d.state_rows @ x > rhs + tol * np.maximum(1.0, np.abs(rhs))):
+                    return False
+            if len(d.input_rows):
+                CK = d.input_rows @ K
+                rhs = d.input_offset - d.input_slope * np.einsum("si,ij,sj->s", CK, X, CK)
+                if np.any(d.input_rows @ u > rhs + tol * np.maximum(1.0, np.abs(rhs))):
+                    return False
+            Acl = d.A + d.B @ K
+            x, X = d.A @ x + d.B @ u, Acl @ X @ Acl.T + self._Wx
+        if len(d.terminal_h) and np.any(d.terminal_H @ x > d.terminal_h + tol * np.maximum(1.0, np.abs(d.terminal_h))):
+            return False
+        return bool(np.linalg.eigvalsh(d.Xbar - X).min() >= -tol * max(1.0, np.abs(d.Xbar).max()))
 
 
 class _PrimalOnly:
