@@ -74,3 +74,29 @@ def test_optimised_gains_step(double_integrator):
         assert not c.info.fallback and not c.info.infeasible
         x = system.step(x, u, noise.sample(rng, 1)[0])
     assert seen == {"reset", "predict"}
+
+
+def test_optimised_gains_never_apply_an_unchecked_plan(double_integrator, monkeypatch):
+    system, noise, cons = double_integrator
+    d = design_psmpc(system, noise, cons, 1e-3, 1.0, 6, variant="optimised", tightening="cantelli")
+    c = OptimisedGainPSMPC(d)
+    x = np.array([4.2, -2.9, 0.4, -0.3])
+    c.step(x)
+    candidate = c._shifted_candidate()
+    monkeypatch.setattr(c, "_admissible", lambda plan, t, tol=1e-6: False)
+    monkeypatch.setattr(c, "_solve_reset", lambda x, t: None)          # force S2
+    u = c.step(candidate.xbar0)
+    assert c.info.fallback and c.info.strategy == "predict"
+    np.testing.assert_allclose(u, candidate.input_for(candidate.xbar0))
+
+
+def test_exact_plan_check_rejects_a_violating_plan(double_integrator):
+    system, noise, cons = double_integrator
+    d = design_psmpc(system, noise, cons, 1e-3, 1.0, 6, variant="optimised", tightening="cantelli")
+    c = OptimisedGainPSMPC(d)
+    c.step(np.array([1.0, 0.5, 0.0, 0.0]))
+    plan = c._shifted_candidate()
+    assert c._admissible(plan, 1)
+    plan.ubar = plan.ubar.copy()
+    plan.ubar[0] = [5.0, 0.0]                   # far beyond |u| <= 1
+    assert not c._admissible(plan, 1)

@@ -89,3 +89,13 @@ def test_optimised_gains_closed_loop_respects_p():
     for row in run.document["constraints"]:
         assert row["violation_rate"] <= row["p"]
     assert np.isfinite(run.document["cost_mean"])
+
+
+@pytest.mark.slow
+def test_dask_cluster_gives_the_local_document():
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        with distributed.Client(cluster) as client:
+            remote = run_case(builtin_case("academic"), runs=16, executor=client).document
+    local = run_case(builtin_case("academic"), runs=16, workers=1).document
+    assert _strip_times(remote) == _strip_times(local)
