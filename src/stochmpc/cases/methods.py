@@ -7,7 +7,9 @@ from dataclasses import dataclass
 from functools import partial
 
 from .._checks import InputError
+from ..control.output_feedback import OutputFeedbackPSMPC
 from ..control.psmpc import FixedGainPSMPC, OptimisedGainPSMPC
+from ..design.output_feedback import design_psmpc_of
 from ..design.psmpc import PSMPCDesign, design_psmpc
 
 
@@ -21,7 +23,8 @@ class Method:
 
 
 # map design-level argument names to case-file fields
-_FIELDS = {"B": "system.B", "Q": "controller.Q", "R": "controller.R", "N": "controller.horizon",
+_FIELDS = {"Q_L": "controller.Q_L", "system.C": "system.C",
+           "B": "system.B", "Q": "controller.Q", "R": "controller.R", "N": "controller.horizon",
            "tightening": "controller.tightening", "epsilon": "controller.epsilon",
            "terminal_noise_scale": "controller.terminal_noise_scale", "K": "controller",
            "constraints": "constraints", "noise.cov": "noise.cov", "terminal_set": "constraints"}
@@ -30,6 +33,12 @@ _FIELDS = {"B": "system.B", "Q": "controller.Q", "R": "controller.R", "N": "cont
 def _design_from_case(case, variant: str) -> PSMPCDesign:
     c = case.controller
     try:
+        if variant == "of-fixed":
+            if case.measurement_noise is None:
+                raise InputError("measurement_noise", "output-feedback methods need a [measurement_noise] table")
+            return design_psmpc_of(case.system, case.noise, case.measurement_noise, list(case.constraints), c.Q, c.R,
+                                   c.horizon, tightening=c.tightening, terminal_noise_scale=c.terminal_noise_scale,
+                                   Q_L=c.Q_L)
         return design_psmpc(case.system, case.noise, list(case.constraints), c.Q, c.R, c.horizon,
                             variant=variant, tightening=c.tightening, epsilon=c.epsilon,
                             terminal_noise_scale=c.terminal_noise_scale)
@@ -51,6 +60,11 @@ def _build_optimised(case):
     return design, partial(OptimisedGainPSMPC, design, case.simulation.constraints_from)
 
 
+def _build_of_fixed(case):
+    design = _design_from_case(case, "of-fixed")
+    return design, partial(OutputFeedbackPSMPC, design, case.simulation.x0, case.simulation.constraints_from)
+
+
 METHODS: dict[str, Method] = {
     "psmpc": Method("psmpc", "Ch. 3",
                     "state feedback; additive white noise with known covariance, any support; gains optimised "
@@ -60,6 +74,11 @@ METHODS: dict[str, Method] = {
                           "state feedback; additive white noise with known covariance, any support; K_t = K_bar, "
                           "exact tightening (3.9)/(3.12); gaussian, cantelli or quantile (2.22)",
                           _build_fixed),
+    "psmpc-of-fixed": Method("psmpc-of-fixed", "Ch. 5 §5.4.2",
+                             "output feedback y = C x + v (needs system.C and [measurement_noise], V > 0); observer "
+                             "and control gains constant (Assumption 1), exact tightening (5.13); gaussian, cantelli, "
+                             "or quantile for Gaussian w and v",
+                             _build_of_fixed),
 }
 
 

@@ -29,7 +29,7 @@ def scenario_for(case: Case, method: str, steps: int | None = None):
     sim = case.simulation
     scenario = Scenario(case.system, case.noise, case.constraints, factory, sim.x0,
                         sim.steps if steps is None else as_int("--steps", steps, minimum=1),
-                        case.controller.Q, case.controller.R, sim.constraints_from)
+                        case.controller.Q, case.controller.R, sim.constraints_from, case.measurement_noise)
     return design, scenario
 
 
@@ -60,7 +60,8 @@ def compare_case(case: Case, methods: list[str], **kwargs) -> list[CaseRun]:
 def _check_start(scenario: Scenario) -> None:
     """Fail early, as a user error, when the problem is infeasible at x0."""
     ctrl = scenario.controller_factory()
+    first = scenario.x0 if getattr(ctrl, "measures", "state") == "state" else scenario.system.C @ scenario.x0
     try:
-        ctrl.step(scenario.x0)
+        ctrl.step(first)
     except InfeasibleStart as err:
         raise InputError("simulation.x0", str(err).split(": ", 1)[-1]) from None

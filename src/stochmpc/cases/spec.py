@@ -28,7 +28,7 @@ TOP_KEYS = {"name", "description", "section", "system", "noise", "measurement_no
 SYSTEM_KEYS = {"A", "B", "Bw", "C"}
 NOISE_KEYS = {"distribution", "cov", "bound", "df", "samples"}
 CONSTRAINT_KEYS = {"kind", "a", "b", "p", "lower", "upper", "name"}
-CONTROLLER_KEYS = {"method", "horizon", "Q", "R", "tightening", "epsilon", "terminal_noise_scale"}
+CONTROLLER_KEYS = {"method", "horizon", "Q", "R", "Q_L", "tightening", "epsilon", "terminal_noise_scale"}
 SIMULATION_KEYS = {"x0", "steps", "runs", "seed", "constraints_from"}
 TIGHTENINGS = ("gaussian", "cantelli", "quantile")
 
@@ -42,6 +42,7 @@ class ControllerSpec:
     tightening: str = "gaussian"
     epsilon: float = 0.2
     terminal_noise_scale: float = 1.0
+    Q_L: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -190,7 +191,8 @@ def _parse_controller(t: dict, system: LinearSystem) -> ControllerSpec:
         method=method, horizon=as_int("controller.horizon", t["horizon"], minimum=1),
         Q=weight_matrix("controller.Q", t.get("Q", 1.0), system.n, definite=False),
         R=weight_matrix("controller.R", t.get("R", 1.0), system.m, definite=True),
-        tightening=tight, epsilon=eps, terminal_noise_scale=scale)
+        tightening=tight, epsilon=eps, terminal_noise_scale=scale,
+        Q_L=weight_matrix("controller.Q_L", t["Q_L"], system.n, definite=True) if "Q_L" in t else None)
 
 
 def _parse_simulation(t: dict, system: LinearSystem) -> SimulationSpec:

@@ -228,7 +228,7 @@ class FixedGainPSMPC(_PSMPCBase):
     method = "psmpc-fixed"
 
     def __init__(self, design: PSMPCDesign, constraints_from: int = 0):
-        if design.variant != "fixed":
+        if design.variant not in ("fixed", "of-fixed"):
             raise InputError("design", "psmpc-fixed needs a design with variant='fixed'")
         super().__init__(design, constraints_from)
         self._Phi = design.Phi
@@ -433,3 +433,38 @@ def make_psmpc_controller(design: PSMPCDesign, constraints_from: int = 0):
     if design.variant == "fixed":
         return FixedGainPSMPC(design, constraints_from)
     return OptimisedGainPSMPC(design, constraints_from)
+
+
+def feasible_initial_states(controller: FixedGainPSMPC, directions: int = 90, bound: float = 1e3) -> np.ndarray:
+    """Vertices of the set of states x0 at which the reset problem S1 is feasible at t = 0 (2-D plants).
+
+    The set is the projection onto x0 of {(x0, v) : G v + E x0 <= b_0, state rows at k = 0},
+    computed exactly as the hull of LP maximisers of d' x0 over ``directions`` directions
+    (HiGHS); a direction in which it is unbounded is cut at ``bound``.
+    """
+    from scipy.optimize import linprog
+
+    d = controller.design
+    if d.n != 2:
+        raise InputError("design", "the feasible set is drawn for 2-state plants only")
+    b0 = controller._rhs(np.zeros(d.n), 0, controller.constraints_from)
+    nv = controller._G.shape[1]
+    A_ub = [np.hstack([controller._E, controller._G])]
+    b_ub = [b0]
+    if len(d.state_rows) and controller.constraints_from == 0:
+        A_ub.append(np.hstack([d.state_rows, np.zeros((len(d.state_rows), nv))]))
+        b_ub.append(d.state_rhs[0])
+    A_ub, b_ub = np.vstack(A_ub), np.concatenate(b_ub)
+    box = [(-bound, bound)] * 2 + [(None, None)] * nv
+    points = []
+    for angle in np.linspace(0, 2 * np.pi, directions, endpoint=False):
+        c = np.zeros(2 + nv)
+        c[:2] = -np.array([np.cos(angle), np.sin(angle)])
+        res = linprog(c, A_ub=A_ub, b_ub=b_ub, bounds=box, method="highs")
+        if res.status == 0:
+            points.append(res.x[:2])
+    if not points:
+        return np.zeros((0, 2))
+    P = np.array(points)
+    centre = P.mean(axis=0)
+    return P[np.argsort(np.arctan2(P[:, 1] - centre[1], P[:, 0] - centre[0]))]

@@ -45,6 +45,8 @@ from ..noise import NoiseModel, make_noise
 from ..sets import EmptyTerminalSet, Polytope, maximal_positive_invariant
 
 VARIANTS = ("fixed", "optimised")
+_SCALAR_FIELDS = ("variant", "tightening", "noise", "measurement_noise", "N", "epsilon", "terminal_noise_scale")
+_JSON_FIELDS = ("noise", "measurement_noise")
 CONVERGENCE_TOL = 1e-6
 MAX_TABLE = 600
 QUANTILE_POINTS = 2**15
@@ -112,6 +114,8 @@ class PSMPCDesign:
     cov_table: np.ndarray
     noise: dict = field(default_factory=dict)
 
+    FORMAT = "stochmpc.PSMPCDesign/1"
+
     def __post_init__(self):
         for f in fields(self):
             v = getattr(self, f.name)
@@ -176,24 +180,23 @@ class PSMPCDesign:
         for f in fields(self):
             v = getattr(self, f.name)
             out[f.name] = v.tolist() if isinstance(v, np.ndarray) else v
-        out["format"] = "stochmpc.PSMPCDesign/1"
+        out["format"] = self.FORMAT
         return out
 
     @classmethod
     def from_dict(cls, data: dict) -> PSMPCDesign:
-        if data.get("format") != "stochmpc.PSMPCDesign/1":
+        if data.get("format") != cls.FORMAT:
             raise InputError("design", "not a stochmpc p-SMPC design document")
         kwargs = {}
         for f in fields(cls):
-            v = data[f.name]
-            kwargs[f.name] = v if f.name in ("variant", "tightening", "noise", "N", "epsilon",
-                                             "terminal_noise_scale") else np.array(v, dtype=float)
+            v = data.get(f.name)
+            kwargs[f.name] = v if (v is None or f.name in _SCALAR_FIELDS) else np.array(v, dtype=float)
         # empty tables keep their 2-D shape through JSON
         n, m = len(kwargs["A"]), np.shape(kwargs["B"])[1]
         for name, cols in (("state_rows", n), ("input_rows", m), ("terminal_H", n)):
             kwargs[name] = kwargs[name].reshape(-1, cols)
         for name in ("state_rhs", "input_rhs"):
-            kwargs[name] = kwargs[name].reshape(len(kwargs["jv"]) if kwargs["variant"] == "fixed" else kwargs["N"], -1)
+            kwargs[name] = kwargs[name].reshape(len(kwargs["jv"]) if kwargs["variant"] != "optimised" else kwargs["N"], -1)
         return cls(**kwargs)
 
     def save(self, path) -> None:
@@ -201,8 +204,9 @@ class PSMPCDesign:
         path = Path(path)
         data = self.to_dict()
         if path.suffix == ".npz":
-            arrays = {k: np.asarray(v) for k, v in data.items() if k not in ("noise",)}
-            arrays["noise"] = np.asarray(json.dumps(data["noise"]))
+            arrays = {k: np.asarray(v) for k, v in data.items() if k not in _JSON_FIELDS and v is not None}
+            for k in _JSON_FIELDS:
+                arrays[k] = np.asarray(json.dumps(data.get(k)))
             np.savez_compressed(path, **arrays)
         else:
             path.write_text(json.dumps(data))
@@ -213,7 +217,8 @@ class PSMPCDesign:
         if path.suffix == ".npz":
             with np.load(path, allow_pickle=False) as z:
                 data = {k: z[k].tolist() for k in z.files}
-            data["noise"] = json.loads(data["noise"])
+            for k in _JSON_FIELDS:
+                data[k] = json.loads(data[k]) if k in data else None
             return cls.from_dict(data)
         return cls.from_dict(json.loads(path.read_text()))
 

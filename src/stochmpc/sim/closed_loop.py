@@ -31,6 +31,7 @@ class Scenario:
     Q: np.ndarray
     R: np.ndarray
     constraints_from: int = 0
+    measurement_noise: NoiseModel | None = None
 
 
 @dataclass
@@ -48,26 +49,59 @@ class RunRecord:
 
 
 def noise_sequence(noise: NoiseModel, seed: np.random.SeedSequence, steps: int) -> np.ndarray:
-    """The run's noise, drawn up front from its own seed so every method sees the same draws."""
+    """The run's process noise, drawn up front from its own seed so every method sees the same draws."""
     return noise.sample(np.random.default_rng(seed), steps)
+
+
+def stationary_estimation_error(AL, Bw, L, noise: NoiseModel, measurement_noise: NoiseModel,
+                                rng: np.random.Generator, history: int) -> np.ndarray:
+    """e_0 = sum_{i<history} AL^i (Bw w_{-i-1} - L v_{-i-1}): the observer's stationary error, drawn from the noise laws."""
+    w = noise.sample(rng, history)
+    v = measurement_noise.sample(rng, history)
+    e = np.zeros(AL.shape[0])
+    for i in range(history):
+        e = AL @ e + Bw @ w[i] - L @ v[i]
+    return e
+
+
+def noise_sequences(scenario: Scenario, seed: np.random.SeedSequence):
+    """(w, v): process noise first, then measurement noise from the same stream.
+
+    Drawing w first keeps w identical to a state-feedback run of the same seed, so state- and
+    output-feedback methods are compared on the same process noise.
+    """
+    rng = np.random.default_rng(seed)
+    w = scenario.noise.sample(rng, scenario.steps)
+    v = scenario.measurement_noise.sample(rng, scenario.steps) if scenario.measurement_noise is not None else None
+    return w, v, rng
 
 
 def simulate(scenario: Scenario, seed: np.random.SeedSequence, keep_trajectory: bool = False) -> RunRecord:
     """Run one closed loop from ``scenario.x0`` for ``scenario.steps`` steps."""
     sc = scenario
-    w = noise_sequence(sc.noise, seed, sc.steps)
+    w, v, rng = noise_sequences(sc, seed)
     ctrl = sc.controller_factory()
     ctrl.reset()
+    output_feedback = getattr(ctrl, "measures", "state") == "output"
+    if output_feedback and (v is None or sc.system.C is None):
+        raise ValueError("measurement_noise: an output-feedback method needs system.C and [measurement_noise]")
+    x0 = np.asarray(sc.x0, dtype=float)
+    if output_feedback:
+        # x0 is the controller's initial estimate; the true state differs from it by the observer's
+        # stationary error, which is what the design assumes (Sigma_0 = diag(P, 0), (5.25))
+        AL, L, history = ctrl.estimation_error_dynamics()
+        x0 = x0 + stationary_estimation_error(AL, sc.system.Bw, L, sc.noise, sc.measurement_noise, rng, history)
     n, m = sc.system.n, sc.system.m
     x = np.zeros((sc.steps + 1, n))
     u = np.zeros((sc.steps, m))
-    x[0] = sc.x0
+    x[0] = x0
     times = np.zeros(sc.steps)
     counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0}
     clock = time.perf_counter
     for t in range(sc.steps):
+        measurement = sc.system.C @ x[t] + v[t] if output_feedback else x[t]   # (5.1)
         t0 = clock()
-        u[t] = ctrl.step(x[t])
+        u[t] = ctrl.step(measurement)
         times[t] = clock() - t0
         info = ctrl.info
         if info.strategy in counts:

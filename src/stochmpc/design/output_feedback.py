@@ -1,0 +1,239 @@
+"""Offline design of output-feedback p-SMPC with constant gains, p-SMPCc (thesis §5.4.2).
+
+Regulator: observer (5.4) x_hat+ = A x_hat + B u + L_bar (y - C x_hat) and control law (5.5)
+u = u_bar + K_bar (x_hat - x_bar). The errors sigma = (e, eps) = (x - x_hat, x_hat - x_bar) obey
+(5.9) with the constant Phi, Psi of (5.39), so that Sigma_{t+1} = Phi Sigma_t Phi' + Psi Omega Psi'.
+
+Choices where the thesis is silent:
+
+* Gains: K_bar, L_bar follow Assumption 1 (steady-state LQG of the sqrt(2)-scaled system with
+  W_bar = scale W and V_bar = 2 scale V), so both output-feedback variants share them and the
+  weights (5.37) exist.
+* The observer starts at its stationary error covariance P (Sigma_11 = P for all t, under any
+  strategy): the initial estimate is x0 and Sigma_{0|0} = diag(P, 0) covers any initial
+  estimation error with covariance <= P. Then, as for state feedback, Sigma_t depends only on
+  the number J of steps since the last reset: Sigma^{(J)} = Phi^J diag(P, 0) Phi'^J + sum_{i<J}
+  Phi^i Psi Omega Psi' Phi'^i, and the tightening (5.13) and J_v (5.18) are tabulated in J.
+* Terminal weights S, S_L solve (5.37) with equality; by Lemma 4 they then satisfy (5.17).
+* Tightening ``quantile`` is exact for Gaussian w and v (it equals ``gaussian``); for other laws
+  use ``cantelli`` (distribution-free).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+
+from .._checks import InputError, as_int, as_scalar, weight_matrix
+from ..chance.ffunc import f_factor
+from ..constraints import ChanceConstraint, check_dimensions
+from ..model import LinearSystem, lqr_gain, spectral_radius
+from ..noise import GaussianNoise, NoiseModel
+from .psmpc import PSMPCDesign, _as_table, _split_constraints, _table_length, _terminal_set
+
+
+@dataclass(frozen=True, eq=False)
+class OutputFeedbackDesign(PSMPCDesign):
+    """p-SMPCc ingredients. Besides the fields of :class:`PSMPCDesign` (with ``cov_table`` holding
+    X^{(J)} = [I I] Sigma^{(J)} [I I]'), it carries the observer gain and the sigma-covariances."""
+
+    C: np.ndarray | None = None
+    V: np.ndarray | None = None
+    L: np.ndarray | None = None
+    Q_L: np.ndarray | None = None
+    S_L: np.ndarray | None = None
+    P_estimation: np.ndarray | None = None   # stationary Sigma_11 under (W, V)
+    Sigma_table: np.ndarray | None = None    # Sigma^{(J)}, shape (J+N+1, 2n, 2n)
+    Sigma_bar: np.ndarray | None = None      # (5.22)
+    measurement_noise: dict | None = None
+
+    FORMAT = "stochmpc.OutputFeedbackDesign/1"
+
+    def sigma_matrices(self):
+        """(Phi, Psi) of (5.9) with the constant gains (5.39)."""
+        return sigma_dynamics(self.A, self.B, self.Bw, self.C, self.K, self.L)
+
+    def theorem1(self) -> dict:
+        """Theorem 2's condition (5.26)-(5.27) and its asymptotic bound (5.28), for constant gains."""
+        return theorem2_certificate(self)
+
+    def summary(self) -> str:
+        cert = self.theorem1()
+        return "\n".join([
+            f"output-feedback p-SMPC design (constant gains, {self.tightening} tightening), N = {self.N}",
+            f"  K_bar = {np.array2string(self.K, precision=4)}",
+            f"  L_bar = {np.array2string(self.L, precision=4)}",
+            f"  spectral radius of Phi (5.39) = {spectral_radius(self.sigma_matrices()[0]):.4f}",
+            f"  terminal set: {self.terminal_H.shape[0]} half-spaces, inner radius {cert['sigma_bar']:.4g}",
+            f"  Theorem 2 (5.26): {'holds' if cert['holds'] else 'does not hold'} "
+            f"(lhs {cert['lhs']:.4g} vs min(sigma_bar^2, lambda_min(Sigma_bar)) {cert['rhs']:.4g})",
+            f"  asymptotic bound (5.28) on |x_bar|^2 + tr Sigma (rho -> 1): {cert['bound']:.4g}",
+        ])
+
+    __str__ = summary
+
+
+def sigma_dynamics(A, B, Bw, C, K, L):
+    """Phi, Psi of (5.9): sigma+ = Phi sigma + Psi [w; v]."""
+    n = A.shape[0]
+    Phi = np.block([[A - L @ C, np.zeros((n, n))], [L @ C, A + B @ K]])
+    Psi = np.block([[Bw, -L], [np.zeros((n, Bw.shape[1])), L]])
+    return Phi, Psi
+
+
+def assumption1_gains(A, B, Bw, C, Q, R, W_bar, V_bar):
+    """K_bar, L_bar: steady-state LQG gains of (sqrt2 A, sqrt2 B, sqrt2 C) (Assumption 1).
+
+    L_bar is the one-step predictor gain, matching the observer form (5.4).
+    """
+    s2 = np.sqrt(2.0)
+    AD, BD, CD = s2 * A, s2 * B, s2 * C
+    try:
+        K, _ = lqr_gain(AD, BD, Q, R)
+        P = sla.solve_discrete_are(AD.T, CD.T, Bw @ W_bar @ Bw.T, V_bar)
+    except (np.linalg.LinAlgError, ValueError):
+        raise InputError("system.C", "no stabilising LQG gains for the sqrt(2)-scaled system of Assumption 1 "
+                         "((A, C) not detectable or (A, B) not stabilisable?)") from None
+    L = AD @ P @ CD.T @ np.linalg.inv(CD @ P @ CD.T + V_bar)
+    return K, L
+
+
+def _lyap(M, Qm):
+    X = sla.solve_discrete_lyapunov(M, Qm)
+    return 0.5 * (X + X.T)
+
+
+def design_psmpc_of(system: LinearSystem, noise: NoiseModel, measurement_noise: NoiseModel,
+                    constraints: list[ChanceConstraint], Q, R, N: int, tightening: str = "gaussian",
+                    terminal_noise_scale: float = 1.0, Q_L=None) -> OutputFeedbackDesign:
+    """Design output-feedback p-SMPC with constant gains (p-SMPCc, §5.4.2).
+
+    Parameters
+    ----------
+    system : LinearSystem
+        Needs ``C`` (y = C x + v, (5.1)).
+    noise, measurement_noise : NoiseModel
+        w (covariance W) and v (covariance V > 0).
+    constraints : list of ChanceConstraint
+        (5.2)-(5.3); output constraints act on C x.
+    Q, R : array_like
+        Weights of (5.15); ``Q_L`` weights the estimation error in (5.16) (default Q).
+    N : int
+        Horizon.
+    tightening : {"gaussian", "cantelli", "quantile"}
+        f(p) of (5.13); ``quantile`` needs Gaussian w and v (it is then exact).
+    terminal_noise_scale : float
+        W_bar = scale W, V_bar = 2 scale V (>= V^D of Assumption 1), scale >= 1.
+    """
+    if system.C is None:
+        raise InputError("system.C", "output feedback needs the output matrix C")
+    N = as_int("N", N, minimum=1)
+    n, m, p_out = system.n, system.m, system.C.shape[0]
+    if noise.dim != system.nw:
+        raise InputError("noise.cov", f"must be {system.nw}x{system.nw} to match Bw")
+    if measurement_noise.dim != p_out:
+        raise InputError("measurement_noise.cov", f"must be {p_out}x{p_out} to match C")
+    V = measurement_noise.cov
+    if np.linalg.eigvalsh(V).min() <= 0:
+        raise InputError("measurement_noise.cov", "must be positive definite (V > 0 in (5.1))")
+    check_dimensions(constraints, system)
+    Q = weight_matrix("Q", Q, n, definite=True)
+    R = weight_matrix("R", R, m, definite=True)
+    Q_L = Q if Q_L is None else weight_matrix("Q_L", Q_L, n, definite=True)
+    scale = as_scalar("terminal_noise_scale", terminal_noise_scale)
+    if scale < 1:
+        raise InputError("terminal_noise_scale", f"must be >= 1, got {scale:g}")
+    if tightening not in ("gaussian", "cantelli", "quantile"):
+        raise InputError("tightening", f"unknown rule {tightening!r}; one of gaussian, cantelli, quantile")
+    if tightening == "quantile" and not (isinstance(noise, GaussianNoise) and isinstance(measurement_noise, GaussianNoise)):
+        raise InputError("tightening", "quantile tightening for output feedback is available for Gaussian w and v "
+                         "(where it is exact); use 'cantelli' for other distributions")
+    rule = "gaussian" if tightening == "quantile" else tightening
+    system.require_stabilisable()
+
+    A, B, Bw, C = system.A, system.B, system.Bw, system.C
+    W_bar, V_bar = scale * noise.cov, 2.0 * scale * V
+    K, L = assumption1_gains(A, B, Bw, C, Q, R, W_bar, V_bar)
+    Phi, Psi = sigma_dynamics(A, B, Bw, C, K, L)
+    if spectral_radius(Phi) >= 1:
+        raise InputError("system.C", "the error system (5.9) is not stable with the Assumption 1 gains")
+    Omega = sla.block_diag(noise.cov, V)
+    Omega_bar = sla.block_diag(W_bar, V_bar)
+    AL, AK = A - L @ C, A + B @ K
+    P_est = _lyap(AL, Bw @ noise.cov @ Bw.T + L @ V @ L.T)                     # Sigma_11 fixed point
+    Sigma_bar = _lyap(Phi, Psi @ Omega_bar @ Psi.T)                             # (5.22)
+    # terminal weights (5.37), which imply (5.17) (Lemma 4)
+    S = _lyap(np.sqrt(2) * AK.T, Q + K.T @ R @ K)
+    S_L = _lyap(np.sqrt(2) * AL.T, Q_L + 2 * C.T @ L.T @ S @ L @ C)
+
+    length = _table_length(Phi, N)
+    Sig = np.zeros((length + N + 1, 2 * n, 2 * n))
+    Sig[0][:n, :n] = P_est
+    Wsig = Psi @ Omega @ Psi.T
+    for J in range(length + N):
+        Sig[J + 1] = Phi @ Sig[J] @ Phi.T + Wsig                                  # (5.39)
+    II = np.hstack([np.eye(n), np.eye(n)])
+    X_table = np.einsum("ij,tjk,lk->til", II, Sig, II)                          # (5.11)
+    S22 = Sig[:, n:, n:]
+
+    (Gs, hs, ps, srcs), (Cu, hu, pu, srcu) = _split_constraints(system, constraints)
+    fs = np.array([f_factor(rule, p) for p in ps])
+    fu = np.array([f_factor(rule, p) for p in pu])
+    var_s = np.einsum("ri,tij,rj->tr", Gs, X_table[: length + 1], Gs)
+    var_u = np.einsum("si,tij,sj->ts", Cu @ K, S22[: length + 1], Cu @ K)        # (5.12)
+    T_s = np.maximum.accumulate(fs * np.sqrt(np.maximum(var_s, 0)), axis=0)      # (5.13)
+    T_u = np.maximum.accumulate(fu * np.sqrt(np.maximum(var_u, 0)), axis=0)
+    Xbar = II @ Sigma_bar @ II.T                                                 # (5.24)
+    Ubar = K @ Sigma_bar[n:, n:] @ K.T
+    term_s = np.maximum(fs * np.sqrt(np.einsum("ri,ij,rj->r", Gs, Xbar, Gs)), T_s[-1])     # (5.23a)
+    term_u = np.maximum(fu * np.sqrt(np.einsum("si,ij,sj->s", Cu, Ubar, Cu)), T_u[-1])     # (5.23b)
+    Xf = _terminal_set(AK, K, Gs, hs - term_s, Cu, hu - term_u, srcs, srcu)
+
+    Q_T = sla.block_diag(Q_L, Q + K.T @ R @ K)
+    S_T = sla.block_diag(S_L, S)
+    jv = np.array([sum(np.trace(Q_T @ Sig[min(J + k, len(Sig) - 1)]) for k in range(N))
+                   + np.trace(S_T @ Sig[min(J + N, len(Sig) - 1)]) for J in range(length + 1)])   # (5.18)
+
+    return OutputFeedbackDesign(
+        variant="of-fixed", A=A.copy(), B=B.copy(), Bw=Bw.copy(), W=noise.cov.copy(), Q=Q, R=R, N=N,
+        tightening=tightening, epsilon=0.0, terminal_noise_scale=scale, K=K, S=S, Xbar=Xbar,
+        state_rows=Gs, state_bounds=hs, state_p=ps, state_source=srcs.astype(float),
+        input_rows=Cu, input_bounds=hu, input_p=pu, input_source=srcu.astype(float),
+        state_rhs=_as_table(hs[None, :] - T_s, length + 1, len(hs)),
+        input_rhs=_as_table(hu[None, :] - T_u, length + 1, len(hu)),
+        state_offset=np.zeros(0), state_slope=np.zeros(0), input_offset=np.zeros(0), input_slope=np.zeros(0),
+        terminal_H=Xf.H.copy(), terminal_h=Xf.h.copy(), jv=jv, gains_s1=np.repeat(K[None], N, axis=0),
+        cov_table=X_table, noise=noise.to_dict(),
+        C=C.copy(), V=V.copy(), L=L, Q_L=Q_L, S_L=S_L, P_estimation=P_est, Sigma_table=Sig, Sigma_bar=Sigma_bar,
+        measurement_noise=measurement_noise.to_dict())
+
+
+def theorem2_certificate(design) -> dict:
+    """(5.26)-(5.28): (N + beta/alpha)/alpha tr(S_T Psi Omega Psi') < rho min(sigma_bar^2, l_min(Sigma_bar)).
+
+    alpha = min(l_min(Q), tr(Q^{-1} + Q_L^{-1})^{-1}), beta = max(l_max(S), tr(S_T)) (5.27); as rho -> 1
+    the asymptotic bound of (5.28) on |x_bar|^2 + tr Sigma is (N + beta/alpha) omega / alpha.
+    """
+    Phi, Psi = design.sigma_matrices()
+    Omega = sla.block_diag(design.W, design.V)
+    S_T = sla.block_diag(design.S_L, design.S)
+    alpha = min(float(np.linalg.eigvalsh(design.Q).min()),
+                1.0 / float(np.trace(np.linalg.inv(design.Q) + np.linalg.inv(design.Q_L))))
+    beta = max(float(np.linalg.eigvalsh(design.S).max()), float(np.trace(S_T)))
+    omega = float(np.trace(S_T @ Psi @ Omega @ Psi.T))
+    norms = np.linalg.norm(design.terminal_H, axis=1)
+    sigma_bar = float(np.min(design.terminal_h / norms)) if len(norms) else np.inf
+    rhs = min(sigma_bar**2, float(np.linalg.eigvalsh(design.Sigma_bar).min()))
+    lhs = (design.N + beta / alpha) / alpha * omega
+    return {"holds": bool(lhs < rhs), "lhs": lhs, "rhs": rhs, "rho_min": lhs / rhs if rhs > 0 else None,
+            "sigma_bar": sigma_bar, "alpha": alpha, "beta": beta, "omega": omega, "bound": lhs / 1.0}
+
+
+def sigma_d_step(A, B, Bw, C, K, L, W, V, S11, S22):
+    """One step of the block-diagonal bound (5.29) (written as (5.58)-(5.59)); Lemma 3-I: it dominates (5.10)."""
+    AL, AK = A - L @ C, A + B @ K
+    S11n = 2 * AL @ S11 @ AL.T + Bw @ W @ Bw.T + 2 * L @ V @ L.T
+    S22n = 2 * AK @ S22 @ AK.T + 2 * L @ C @ S11 @ C.T @ L.T + 2 * L @ V @ L.T
+    return S11n, S22n

@@ -1,0 +1,133 @@
+"""Chapter 5 with constant gains (p-SMPCc): covariance recursion, Lemmas 3-4, closed loop, case files."""
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+
+import stochmpc as sm
+from stochmpc.cases.spec import case_from_dict
+from stochmpc.design.output_feedback import design_psmpc_of, sigma_d_step, sigma_dynamics
+
+
+@pytest.fixture
+def of_plant():
+    system = sm.LinearSystem([[1, 1], [0, 1.0]], [[0.5], [1.0]], np.eye(2), np.eye(2))
+    w = sm.make_noise("gaussian", 0.01 * np.eye(2))
+    v = sm.make_noise("gaussian", 1e-4 * np.eye(2))
+    cons = [sm.ChanceConstraint("state", [0, 1], 2, 0.1)] + sm.box_constraints("input", [-1], [1], 0.1, 1)
+    return system, w, v, cons
+
+
+def test_sigma_recursion_matches_monte_carlo(of_plant):
+    system, w, v, cons = of_plant
+    d = design_psmpc_of(system, w, v, cons, 1.0, 0.01, 9)
+    Phi, Psi = d.sigma_matrices()
+    rng = np.random.default_rng(0)
+    runs, J = 200_000, 6
+    e0 = rng.multivariate_normal(np.zeros(2), d.P_estimation, runs)
+    sigma = np.hstack([e0, np.zeros((runs, 2))])
+    for _ in range(J):
+        xi = np.hstack([w.sample(rng, runs), v.sample(rng, runs)])
+        sigma = sigma @ Phi.T + xi @ Psi.T                                   # (5.9)
+    np.testing.assert_allclose(np.cov(sigma.T), d.Sigma_table[J], rtol=0.02, atol=2e-4)   # MC std ~ 4e-5
+
+
+def test_lemma4_block_diagonal_bound():
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        G = rng.normal(size=(6, 6))
+        M = G @ G.T
+        D = sla.block_diag(2 * M[:3, :3], 2 * M[3:, 3:])
+        assert np.linalg.eigvalsh(D - M).min() >= -1e-9
+
+
+def test_lemma3_part1_on_random_gains():
+    rng = np.random.default_rng(2)
+    n, p = 3, 2
+    for _ in range(50):
+        A, B, Bw, C = rng.normal(size=(n, n)), rng.normal(size=(n, 1)), rng.normal(size=(n, n)), rng.normal(size=(p, n))
+        K, L = rng.normal(size=(1, n)), rng.normal(size=(n, p))
+        W, V = np.diag(rng.uniform(0.1, 1, n)), np.diag(rng.uniform(0.1, 1, p))
+        G = rng.normal(size=(2 * n, 2 * n))
+        Sigma = G @ G.T                                                      # any covariance ...
+        S11, S22 = 2 * Sigma[:n, :n], 2 * Sigma[n:, n:]                      # ... and its Lemma-4 bound
+        Phi, Psi = sigma_dynamics(A, B, Bw, C, K, L)
+        nxt = Phi @ Sigma @ Phi.T + Psi @ sla.block_diag(W, V) @ Psi.T       # (5.10)
+        S11n, S22n = sigma_d_step(A, B, Bw, C, K, L, W, V, S11, S22)         # (5.29)
+        assert np.linalg.eigvalsh(sla.block_diag(S11n, S22n) - nxt).min() >= -1e-8 * np.abs(nxt).max()
+
+
+def test_design_validation(of_plant):
+    system, w, v, cons = of_plant
+    with pytest.raises(ValueError, match="^system.C: output feedback needs"):
+        design_psmpc_of(sm.LinearSystem(system.A, system.B), w, v, cons, 1.0, 0.01, 9)
+    with pytest.raises(ValueError, match="^measurement_noise.cov: must be positive definite"):
+        design_psmpc_of(system, w, sm.make_noise("gaussian", np.zeros((2, 2))), cons, 1.0, 0.01, 9)
+    with pytest.raises(ValueError, match="^tightening: quantile tightening for output feedback"):
+        design_psmpc_of(system, w, sm.make_noise("uniform", 1e-4 * np.eye(2)), cons, 1.0, 0.01, 9, tightening="quantile")
+
+
+def test_design_round_trip(of_plant, tmp_path):
+    system, w, v, cons = of_plant
+    d = design_psmpc_of(system, w, v, cons, 1.0, 0.01, 9, tightening="cantelli")
+    d.save(tmp_path / "of.json")
+    e = sm.design.output_feedback.OutputFeedbackDesign.load(tmp_path / "of.json")
+    np.testing.assert_array_equal(e.L, d.L)
+    np.testing.assert_array_equal(e.Sigma_table, d.Sigma_table)
+    assert "Theorem 2" in str(e)
+
+
+def _partial_measurement_case(runs=300):
+    return case_from_dict({
+        "name": "partial",
+        "system": {"A": [[1.1, 0.4], [0.0, 0.9]], "B": [[0.0], [1.0]], "C": [[1.0, 0.0]]},
+        "noise": {"distribution": "uniform", "cov": [[0.002, 0.0], [0.0, 0.002]]},
+        "measurement_noise": {"distribution": "triangular", "cov": [[0.001]]},
+        "constraints": [{"kind": "state", "a": [1.0, 0.0], "b": 0.5, "p": 0.15},
+                        {"kind": "input", "lower": [-3.0], "upper": [3.0], "p": 0.1}],
+        "controller": {"method": "psmpc-of-fixed", "horizon": 8, "Q": 1.0, "R": 0.1, "tightening": "cantelli"},
+        "simulation": {"x0": [0.8, -0.2], "steps": 30, "runs": runs, "seed": 3, "constraints_from": 2},
+    })
+
+
+@pytest.mark.slow
+def test_closed_loop_with_partial_non_gaussian_measurements_keeps_violations_below_p():
+    run = sm.run_case(_partial_measurement_case(), workers=2)
+    assert run.document["infeasible_steps"] == 0 and run.document["fallback_steps"] == 0
+    for row in run.document["constraints"]:
+        assert row["violation_rate"] <= row["p"]
+        assert row["violation_rate_by_step"][2] <= row["p"]        # the constraint binds at t = 2
+
+
+@pytest.mark.slow
+def test_gaussian_output_feedback_tightening_is_exact_at_the_binding_step():
+    raw = dict(_partial_measurement_case().raw)
+    raw["noise"] = {"distribution": "gaussian", "cov": [[0.002, 0.0], [0.0, 0.002]]}
+    raw["measurement_noise"] = {"distribution": "gaussian", "cov": [[0.001]]}
+    raw["controller"] = {**raw["controller"], "tightening": "gaussian"}
+    raw["simulation"] = {**raw["simulation"], "runs": 2000}
+    run = sm.run_case(case_from_dict(raw), workers=2)
+    row = run.document["constraints"][0]
+    k = round(row["violation_rate_by_step"][2] * 2000)
+    lo, hi = sm.sim.clopper_pearson(k, 2000, 0.99)
+    assert lo <= row["p"] <= hi                 # x1 at t = 2 is decided by u_0: violation exactly p
+
+
+def test_output_feedback_method_needs_measurement_noise(capsys):
+    from stochmpc.cli import main
+
+    assert main(["run", "academic", "--method", "psmpc-of-fixed", "--runs", "2", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: measurement_noise: ") or err.startswith("error: system.C: "), err
+
+
+def test_of_case_runs_from_the_cli(tmp_path, capsys):
+    from stochmpc.cli import main
+
+    out = tmp_path / "of.json"
+    assert main(["run", "of-double-integrator", "--runs", "4", "--steps", "10", "--workers", "1", "--quiet",
+                 "--json", str(out)]) == 0
+    import json
+
+    doc = json.loads(out.read_text())
+    assert doc["method"] == "psmpc-of-fixed" and doc["infeasible_steps"] == 0
