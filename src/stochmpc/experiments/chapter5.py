@@ -35,9 +35,10 @@ def _campaign(ctx: Context, label: str, method: str, tightening: str):
 
 
 def overshoot(mean: np.ndarray) -> float:
-    """Peak of a mean trajectory beyond 0 on the side opposite to its initial value (0 if none)."""
-    first = mean[np.flatnonzero(np.abs(mean) > 1e-12)[0]] if np.any(np.abs(mean) > 1e-12) else 0.0
-    return float(min(mean.min(), 0.0)) if first > 0 else float(max(mean.max(), 0.0))
+    """Extreme of a mean trajectory beyond 0, opposite in sign to its largest excursion and after it (0 if none)."""
+    k = int(np.argmax(np.abs(mean)))
+    after = mean[k:]
+    return float(min(after.min(), 0.0)) if mean[k] > 0 else float(max(after.max(), 0.0))
 
 
 def _trajectories(run):
@@ -140,8 +141,8 @@ def exp_table51(ctx: Context) -> dict:
         for q, t in zip(QUANTITIES, THESIS_TABLE51[label]):
             rows.append(row(q, None, t, method="psmpc-of", variant=label, status="not implemented yet"))
     return experiment("table-5.1", "Dynamic behaviour of output-feedback p-SMPC (§5.7)", rows, [],
-                      "Overshoot: the extreme of the sample-mean trajectory beyond 0 on the side opposite to its "
-                      "initial value. Variances are sample variances over the runs at each k, maximised over k.")
+                      "Overshoot: the extreme of the sample-mean trajectory beyond 0, opposite in sign to its largest "
+                      "excursion and after it. Variances are sample variances over the runs at each k, maximised over k.")
 
 
 EXPERIMENTS = {"fig-5.1": exp_fig51, "fig-5.2": exp_fig52, "fig-5.3": exp_fig53, "table-5.1": exp_table51}
