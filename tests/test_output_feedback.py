@@ -131,3 +131,58 @@ def test_of_case_runs_from_the_cli(tmp_path, capsys):
 
     doc = json.loads(out.read_text())
     assert doc["method"] == "psmpc-of-fixed" and doc["infeasible_steps"] == 0
+
+
+# ---------------------------------------------------------------------------- p-SMPCl (optimised gains)
+@pytest.fixture(scope="module")
+def lmi_pair():
+    case = sm.builtin_case("of-double-integrator")
+    fixed, ffix = sm.cases.methods.get_method("psmpc-of-fixed").build(case)
+    opt, fopt = sm.cases.methods.get_method("psmpc-of").build(case)
+    return case, fixed, ffix, opt, fopt
+
+
+def test_terminal_bound_is_block_diagonal_and_dominates(lmi_pair):
+    _, fixed, _, opt, _ = lmi_pair
+    n = opt.n
+    assert np.abs(opt.Sigma_bar[:n, n:]).max() < 1e-12          # (5.33) by the separation principle
+    assert np.linalg.eigvalsh(opt.P_estimation - fixed.P_estimation).min() >= -1e-12   # P^D >= P (Lemma 3)
+
+
+def test_lmi_feasible_set_is_inside_the_constant_gain_one(lmi_pair):
+    _, _, ffix, _, fopt = lmi_pair
+    c_fix, c_opt = ffix(), fopt()
+    zero = np.zeros((2, 2))
+    tested = 0
+    for x0 in ([0.0, 0.0], [3.0, -1.0], [-4.0, 1.5], [8.0, -3.0], [12.0, 1.0], [-10.0, 0.5]):
+        x0 = np.array(x0)
+        c_opt.reset()
+        if c_opt._solve(x0, c_opt._S11_pred, zero, 0, "reset") is not None:
+            tested += 1
+            c_fix._inner.reset()
+            assert c_fix._inner._solve_reset(x0, 0) is not None, x0         # p-SMPCl region within p-SMPCc's
+    assert tested >= 2
+
+
+def test_lmi_plan_check_and_fallback(lmi_pair, monkeypatch):
+    case, _, _, opt, fopt = lmi_pair
+    c = fopt()
+    c.step(case.system.C @ case.simulation.x0)
+    cand = c._candidate()
+    assert c._admissible(cand, 1)                                   # the shifted plan is feasible (§5.5)
+    bad = dict(cand, ubar=cand["ubar"] + 5.0)
+    assert not c._admissible(bad, 1)
+    monkeypatch.setattr(c, "_solve", lambda *a, **k: None)
+    x_hat = c.x_hat.copy()
+    u = c.step(case.system.C @ cand["xbar0"])
+    assert c.info.fallback and c.info.strategy == "predict"
+    np.testing.assert_allclose(u, cand["ubar"][0] + cand["K"][0] @ (x_hat - cand["xbar0"]))          # (5.5)
+
+
+@pytest.mark.slow
+def test_lmi_closed_loop_has_no_fallback_and_respects_p():
+    case = sm.builtin_case("of-double-integrator")
+    run = sm.run_case(case, "psmpc-of", runs=4, steps=12, workers=2)
+    assert run.document["infeasible_steps"] == 0 and run.document["fallback_steps"] == 0
+    for row in run.document["constraints"]:
+        assert row["violation_rate"] <= row["p"]

@@ -7,9 +7,9 @@ from dataclasses import dataclass
 from functools import partial
 
 from .._checks import InputError
-from ..control.output_feedback import OutputFeedbackPSMPC
+from ..control.output_feedback import OptimisedOutputFeedbackPSMPC, OutputFeedbackPSMPC
 from ..control.psmpc import FixedGainPSMPC, OptimisedGainPSMPC
-from ..design.output_feedback import design_psmpc_of
+from ..design.output_feedback import design_psmpc_of, design_psmpc_of_lmi
 from ..design.psmpc import PSMPCDesign, design_psmpc
 
 
@@ -33,9 +33,13 @@ _FIELDS = {"Q_L": "controller.Q_L", "system.C": "system.C",
 def _design_from_case(case, variant: str) -> PSMPCDesign:
     c = case.controller
     try:
-        if variant == "of-fixed":
+        if variant in ("of-fixed", "of-optimised"):
             if case.measurement_noise is None:
                 raise InputError("measurement_noise", "output-feedback methods need a [measurement_noise] table")
+            if variant == "of-optimised":
+                return design_psmpc_of_lmi(case.system, case.noise, case.measurement_noise, list(case.constraints),
+                                           c.Q, c.R, c.horizon, tightening=c.tightening, epsilon=c.epsilon,
+                                           terminal_noise_scale=c.terminal_noise_scale, Q_L=c.Q_L)
             return design_psmpc_of(case.system, case.noise, case.measurement_noise, list(case.constraints), c.Q, c.R,
                                    c.horizon, tightening=c.tightening, terminal_noise_scale=c.terminal_noise_scale,
                                    Q_L=c.Q_L)
@@ -65,6 +69,11 @@ def _build_of_fixed(case):
     return design, partial(OutputFeedbackPSMPC, design, case.simulation.x0, case.simulation.constraints_from)
 
 
+def _build_of_optimised(case):
+    design = _design_from_case(case, "of-optimised")
+    return design, partial(OptimisedOutputFeedbackPSMPC, design, case.simulation.x0, case.simulation.constraints_from)
+
+
 METHODS: dict[str, Method] = {
     "psmpc": Method("psmpc", "Ch. 3",
                     "state feedback; additive white noise with known covariance, any support; gains optimised "
@@ -79,6 +88,11 @@ METHODS: dict[str, Method] = {
                              "and control gains constant (Assumption 1), exact tightening (5.13); gaussian, cantelli, "
                              "or quantile for Gaussian w and v",
                              _build_of_fixed),
+    "psmpc-of": Method("psmpc-of", "Ch. 5 §5.4.1, §5.6",
+                       "output feedback y = C x + v (needs system.C and [measurement_noise], V > 0); observer and "
+                       "control gains optimised on-line (LMIs (5.61)-(5.69), convex-concave iterations for "
+                       "M~ = M^-1), linearised tightening (5.32); gaussian or cantelli",
+                       _build_of_optimised),
 }
 
 

@@ -237,3 +237,79 @@ def sigma_d_step(A, B, Bw, C, K, L, W, V, S11, S22):
     S11n = 2 * AL @ S11 @ AL.T + Bw @ W @ Bw.T + 2 * L @ V @ L.T
     S22n = 2 * AK @ S22 @ AK.T + 2 * L @ C @ S11 @ C.T @ L.T + 2 * L @ V @ L.T
     return S11n, S22n
+
+
+def design_psmpc_of_lmi(system: LinearSystem, noise: NoiseModel, measurement_noise: NoiseModel,
+                        constraints: list[ChanceConstraint], Q, R, N: int, tightening: str = "gaussian",
+                        epsilon: float = 0.2, terminal_noise_scale: float = 1.0, Q_L=None) -> OutputFeedbackDesign:
+    """Offline part of output-feedback p-SMPC with optimised gains, p-SMPCl (§5.4.1, §5.6).
+
+    Assumption 1 gains, the block-diagonal terminal bound Sigma_bar^D of (5.33), the terminal set of
+    (5.35) (linear forms with alpha_x = alpha_u = ``epsilon``), the weights (5.37), and the initial
+    estimation-error bound P^D: the fixed point of (5.29a) with L_bar, which dominates the stationary
+    estimation-error covariance (Lemma 3).
+    """
+    if tightening not in ("gaussian", "cantelli"):
+        raise InputError("tightening", "the optimised-gain variant (psmpc-of) linearises f(p)^2 b'Xb and needs "
+                         "'gaussian' or 'cantelli'")
+    epsilon = as_scalar("epsilon", epsilon)
+    if not 0 < epsilon <= 1:
+        raise InputError("epsilon", f"must lie in (0, 1], got {epsilon:g}")
+    d = design_psmpc_of(system, noise, measurement_noise, constraints, Q, R, N, tightening=tightening,
+                        terminal_noise_scale=terminal_noise_scale, Q_L=Q_L)
+    n = d.n
+    s2 = np.sqrt(2.0)
+    AD, BD, CD, VD = s2 * d.A, s2 * d.B, s2 * d.C, 2.0 * d.V
+    W_bar, V_bar = d.terminal_noise_scale * d.W, 2.0 * d.terminal_noise_scale * d.V
+    Phi_D = np.block([[AD - d.L @ CD, np.zeros((n, n))], [d.L @ CD, AD + BD @ d.K]])
+    _, Psi = sigma_dynamics(d.A, d.B, d.Bw, d.C, d.K, d.L)
+    Sigma_bar_D = _lyap(Phi_D, Psi @ sla.block_diag(W_bar, V_bar) @ Psi.T)                    # (5.33)
+    S11_bar, S22_bar = Sigma_bar_D[:n, :n], Sigma_bar_D[n:, n:]
+    P_D = _lyap(AD - d.L @ CD, d.Bw @ d.W @ d.Bw.T + d.L @ VD @ d.L.T)                        # (5.29a) fixed point
+    offs, slopes = _linear_forms_checked(d.state_bounds, d.state_p, d.state_source, tightening, epsilon)
+    offu, slopeu = _linear_forms_checked(d.input_bounds, d.input_p, d.input_source, tightening, epsilon)
+    XbarD, UbarD = S11_bar + S22_bar, d.K @ S22_bar @ d.K.T
+    term_s = offs - slopes * np.einsum("ri,ij,rj->r", d.state_rows, XbarD, d.state_rows)                # (5.35a)
+    term_u = offu - slopeu * np.einsum("si,ij,sj->s", d.input_rows, UbarD, d.input_rows)               # (5.35b)
+    Xf = _terminal_set(d.A + d.B @ d.K, d.K, d.state_rows, term_s, d.input_rows, term_u,
+                       d.state_source, d.input_source)
+    state_rhs0 = offs - slopes * np.einsum("ri,ij,rj->r", d.state_rows, P_D, d.state_rows)  # k = 0 of a reset
+    import dataclasses
+
+    return dataclasses.replace(
+        d, variant="of-optimised", epsilon=epsilon, Xbar=XbarD,
+        state_offset=offs, state_slope=slopes, input_offset=offu, input_slope=slopeu,
+        terminal_H=Xf.H.copy(), terminal_h=Xf.h.copy(), Sigma_bar=Sigma_bar_D, P_estimation=P_D,
+        state_rhs=_as_table(np.repeat(state_rhs0[None], N, axis=0), N, len(offs)),
+        input_rhs=_as_table(np.repeat(offu[None], N, axis=0), N, len(offu)),
+        jv=np.zeros(1), cov_table=np.zeros((1, n, n)), Sigma_table=np.zeros((1, 2 * n, 2 * n)))
+
+
+def _linear_forms_checked(bounds, p, sources, rule, epsilon):
+    from ..chance.tightening import linearised_bound
+
+    if len(bounds) == 0:
+        return np.zeros(0), np.zeros(0)
+    pairs = []
+    for b, pi, src in zip(bounds, p, sources):
+        if b <= 0:
+            raise InputError(f"constraints[{int(src)}].b", "the linearised tightening (5.32) needs a bound > 0")
+        pairs.append(linearised_bound(b, f_factor(rule, pi), epsilon))
+    return np.array([o for o, _ in pairs]), np.array([s for _, s in pairs])
+
+
+def sigma_d_recursion(design, xbar0, S11, S22, ubar, gains_K, gains_L):
+    """The bound recursion (5.29) along a plan: x_bar_k, Sigma^D_11,k, Sigma^D_22,k for k = 0..N."""
+    s2 = np.sqrt(2.0)
+    AD, BD, CD, VD = s2 * design.A, s2 * design.B, s2 * design.C, 2.0 * design.V
+    Wx = design.Bw @ design.W @ design.Bw.T
+    xs, S11s, S22s = [xbar0], [S11], [S22]
+    for k in range(len(ubar)):
+        K, L = gains_K[k], gains_L[k]
+        AL, AK = AD - L @ CD, AD + BD @ K
+        S11n = AL @ S11s[-1] @ AL.T + Wx + L @ VD @ L.T                                          # (5.29a)
+        S22n = AK @ S22s[-1] @ AK.T + L @ CD @ S11s[-1] @ CD.T @ L.T + L @ VD @ L.T              # (5.29b)
+        xs.append(design.A @ xs[-1] + design.B @ ubar[k])
+        S11s.append(0.5 * (S11n + S11n.T))
+        S22s.append(0.5 * (S22n + S22n.T))
+    return np.array(xs), np.array(S11s), np.array(S22s)

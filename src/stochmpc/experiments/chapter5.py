@@ -5,13 +5,15 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
+from .._checks import InputError
 from ..cases import builtin_case
 from ..cases.runner import run_case
 from ..control.psmpc import feasible_initial_states
 from .base import Context, experiment, row, save_figure
 
 # (label, method, tightening): (1) Gaussian, (2) distribution unknown (Cantelli)
-VARIANTS = (("p-SMPCc (1)", "psmpc-of-fixed", "gaussian"), ("p-SMPCc (2)", "psmpc-of-fixed", "cantelli"))
+VARIANTS = (("p-SMPCc (1)", "psmpc-of-fixed", "gaussian"), ("p-SMPCc (2)", "psmpc-of-fixed", "cantelli"),
+            ("p-SMPCl (1)", "psmpc-of", "gaussian"), ("p-SMPCl (2)", "psmpc-of", "cantelli"))
 THESIS_TABLE51 = {
     "p-SMPCc (1)": (-0.3395, 0.0608, -0.0125, 0.3298, 0.0358, 0.0058),
     "p-SMPCc (2)": (-0.3395, 0.0608, -0.0125, 0.3298, 0.0358, 0.0058),
@@ -27,11 +29,36 @@ def _case(tightening: str):
 
 
 def _campaign(ctx: Context, label: str, method: str, tightening: str):
+    """The runs of one variant (cached), or the InputError that says why it has no design."""
     key = ("of", label)
     if key not in ctx.cache:
-        ctx.cache[key] = run_case(_case(tightening), method, runs=ctx.runs(200, 40), workers=ctx.workers,
-                                  executor=ctx.executor, progress=ctx.progress, keep_trajectories=10**6)
+        runs = ctx.runs(200, 40) if method == "psmpc-of-fixed" else ctx.runs(200, 12)
+        try:
+            ctx.cache[key] = run_case(_case(tightening), method, runs=runs, workers=ctx.workers,
+                                      executor=ctx.executor, progress=ctx.progress, keep_trajectories=10**6)
+        except InputError as err:
+            ctx.cache[key] = err
     return ctx.cache[key]
+
+
+def _available(ctx):
+    """(label, method, run) of the variants that have a design."""
+    out = []
+    for label, method, tight in VARIANTS:
+        run = _campaign(ctx, label, method, tight)
+        if not isinstance(run, InputError):
+            out.append((label, method, run))
+    return out
+
+
+def _unavailable_rows(ctx, quantity):
+    rows = []
+    for label, method, tight in VARIANTS:
+        run = _campaign(ctx, label, method, tight)
+        if isinstance(run, InputError):
+            rows.append(row(quantity, None, None, method=method, variant=label,
+                            status=f"no design: {run.where}: {run.what}"))
+    return rows
 
 
 def overshoot(mean: np.ndarray) -> float:
@@ -52,16 +79,22 @@ def exp_fig51(ctx: Context) -> dict:
 
     fig, ax = plt.subplots(figsize=(6, 5))
     rows = []
-    for (label, method, tight), style in zip(VARIANTS, ("b-", "r--")):
+    for (label, method, tight), style in zip(VARIANTS, ("b-", "r--", "g-.", "m:")):
         case = _case(tight)
-        _, factory = get_method(method).build(case)
+        try:
+            _, factory = get_method(method).build(case)
+        except InputError as err:
+            rows.append(row("area of the feasible set of x_hat_0", None, None, method=method, variant=label,
+                            status=f"no design: {err.where}: {err.what}"))
+            continue
         ctrl = factory()
-        V = feasible_initial_states(ctrl._inner)
+        V = (feasible_initial_states(ctrl._inner) if method == "psmpc-of-fixed"
+             else _feasible_by_rays(ctrl, ctx.runs(24, 12), ctx.runs(8, 6)))
         ax.fill(V[:, 0], V[:, 1], alpha=0.15, color=style[0])
         ax.plot(np.append(V[:, 0], V[0, 0]), np.append(V[:, 1], V[0, 1]), style, label=label)
         area = 0.5 * abs(np.dot(V[:, 0], np.roll(V[:, 1], 1)) - np.dot(V[:, 1], np.roll(V[:, 0], 1)))
         rows.append(row("area of the feasible set of x_hat_0", area, None, method=method, variant=label))
-        rows.append(row("x0 = (5, -1.5) is feasible (1 = yes)", _inside(V, np.array([5.0, -1.5])), True,
+        rows.append(row("x0 = (5, -1.5) is feasible (1 = yes)", _s1_feasible(ctrl, np.array([5.0, -1.5])), True,
                         method=method, variant=label))
     ax.plot(5, -1.5, "ko", label="x0 of Figs. 5.2-5.3")
     ax.set_xlabel("x1")
@@ -71,14 +104,41 @@ def exp_fig51(ctx: Context) -> dict:
     save_figure(fig, ctx.out / "fig-5.1.png")
     return experiment("fig-5.1", "Feasible sets of output-feedback p-SMPC", rows, ["fig-5.1.png"],
                       "Computed as the exact projection onto x_hat_0 of the S1 problem's constraint polytope at t = 0 "
-                      "(support LPs in 90 directions), with Sigma_0 = diag(P, 0), P the stationary estimation error "
-                      "covariance. (1) Gaussian tightening, (2) Cantelli. The p-SMPCl variants are not implemented yet.")
+                      "(support LPs in 90 directions) for p-SMPCc, with Sigma_0 = diag(P, 0), P the stationary estimation "
+                      "error covariance; by bisection of S1's feasibility along rays for p-SMPCl (Sigma^D_0 = (P^D, 0)). "
+                      "(1) Gaussian tightening, (2) Cantelli.")
 
 
-def _inside(V: np.ndarray, p: np.ndarray) -> bool:
-    edges = np.roll(V, -1, axis=0) - V
-    cross = edges[:, 0] * (p[1] - V[:, 1]) - edges[:, 1] * (p[0] - V[:, 0])
-    return bool(np.all(cross >= -1e-9) or np.all(cross <= 1e-9))
+def _feasible_by_rays(ctrl, rays: int, bisections: int) -> np.ndarray:
+    """Boundary points of the S1-feasible set of an optimised-gain controller, by bisection along rays.
+
+    The set is star-shaped around the origin along each ray only if it is convex; for p-SMPCl it is
+    the feasibility set of a sequence of convex SDPs, so the rays give a sampled boundary.
+    """
+    d = ctrl.design
+    zero = np.zeros((d.n, d.n))
+    points = []
+    for angle in np.linspace(0, 2 * np.pi, rays, endpoint=False):
+        direction = np.array([np.cos(angle), np.sin(angle)])
+        lo, hi = 0.0, 60.0
+        for _ in range(bisections):
+            mid = 0.5 * (lo + hi)
+            ctrl.reset()
+            if ctrl._solve(mid * direction, ctrl._S11_pred, zero, 0, "reset") is not None:
+                lo = mid
+            else:
+                hi = mid
+        points.append(lo * direction)
+    return np.array(points)
+
+
+def _s1_feasible(ctrl, x0: np.ndarray) -> bool:
+    """Does the reset problem at t = 0 admit a (checked) plan from the estimate x0?"""
+    ctrl.reset()
+    if hasattr(ctrl, "_inner"):
+        ctrl._inner.reset()
+        return ctrl._inner._solve_reset(x0, 0) is not None
+    return ctrl._solve(x0, ctrl._S11_pred, np.zeros((ctrl.design.n,) * 2), 0, "reset") is not None
 
 
 def _band_plot(ax, series: np.ndarray, title: str):
@@ -96,10 +156,10 @@ def _band_plot(ax, series: np.ndarray, title: str):
 
 
 def exp_fig52(ctx: Context) -> dict:
-    fig, axes = plt.subplots(len(VARIANTS), 2, figsize=(11, 3.6 * len(VARIANTS)), squeeze=False)
-    rows = []
-    for i, (label, method, tight) in enumerate(VARIANTS):
-        run = _campaign(ctx, label, method, tight)
+    avail = _available(ctx)
+    fig, axes = plt.subplots(len(avail), 2, figsize=(11, 3.6 * len(avail)), squeeze=False)
+    rows = _unavailable_rows(ctx, "violation frequency of x2 <= 2")
+    for i, (label, method, run) in enumerate(avail):
         X, _ = _trajectories(run)
         _band_plot(axes[i, 0], X[:, :, 0], f"{label}: x1")
         _band_plot(axes[i, 1], X[:, :, 1], f"{label}: x2")
@@ -113,10 +173,10 @@ def exp_fig52(ctx: Context) -> dict:
 
 
 def exp_fig53(ctx: Context) -> dict:
-    fig, axes = plt.subplots(1, len(VARIANTS), figsize=(5.5 * len(VARIANTS), 3.6), squeeze=False)
-    rows = []
-    for i, (label, method, tight) in enumerate(VARIANTS):
-        run = _campaign(ctx, label, method, tight)
+    avail = _available(ctx)
+    fig, axes = plt.subplots(1, len(avail), figsize=(5.5 * len(avail), 3.6), squeeze=False)
+    rows = _unavailable_rows(ctx, "violation frequency of the input constraints")
+    for i, (label, method, run) in enumerate(avail):
         _, U = _trajectories(run)
         _band_plot(axes[0, i], U[:, :, 0], f"{label}: u")
         for b in (1.0, -1.0):
@@ -132,14 +192,15 @@ def exp_table51(ctx: Context) -> dict:
     rows = []
     for label, method, tight in VARIANTS:
         run = _campaign(ctx, label, method, tight)
+        if isinstance(run, InputError):
+            rows += [row(q, None, t, method=method, variant=label, status=f"no design: {run.where}: {run.what}")
+                     for q, t in zip(QUANTITIES, THESIS_TABLE51[label])]
+            continue
         X, U = _trajectories(run)
         ours = (overshoot(X[:, :, 0].mean(axis=0)), overshoot(X[:, :, 1].mean(axis=0)), overshoot(U[:, :, 0].mean(axis=0)),
                 X[:, :, 0].var(axis=0).max(), X[:, :, 1].var(axis=0).max(), U[:, :, 0].var(axis=0).max())
         for q, o, t in zip(QUANTITIES, ours, THESIS_TABLE51[label]):
-            rows.append(row(q, o, t, method=method, variant=label))
-    for label in ("p-SMPCl (1)", "p-SMPCl (2)"):
-        for q, t in zip(QUANTITIES, THESIS_TABLE51[label]):
-            rows.append(row(q, None, t, method="psmpc-of", variant=label, status="not implemented yet"))
+            rows.append(row(q, o, t, method=method, variant=label, runs=run.result.runs))
     return experiment("table-5.1", "Dynamic behaviour of output-feedback p-SMPC (§5.7)", rows, [],
                       "Overshoot: the extreme of the sample-mean trajectory beyond 0, opposite in sign to its largest "
                       "excursion and after it. Variances are sample variances over the runs at each k, maximised over k.")
