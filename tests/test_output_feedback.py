@@ -186,3 +186,48 @@ def test_lmi_closed_loop_has_no_fallback_and_respects_p():
     assert run.document["infeasible_steps"] == 0 and run.document["fallback_steps"] == 0
     for row in run.document["constraints"]:
         assert row["violation_rate"] <= row["p"]
+
+
+# ---------------------------------------------------------------------------- hard input bounds (§5.4.3)
+def _hard_input_case(mode: str, A=((0.8, 0.3), (0.0, 0.7))):
+    return case_from_dict({
+        "name": "hard-input",
+        "system": {"A": [list(r) for r in A], "B": [[0.0, 1.0], [1.0, 0.0]], "C": [[1.0, 0.0]]},
+        "noise": {"distribution": "gaussian", "cov": [[0.01, 0.0], [0.0, 0.01]]},
+        "measurement_noise": {"distribution": "gaussian", "cov": [[0.001]]},
+        "constraints": [{"kind": "state", "a": [1.0, 0.0], "b": 1.0, "p": 0.1},
+                        {"kind": "input", "a": [1.0, 0.0], "b": 0.05, "p": 0.1}],
+        "controller": {"method": "psmpc-of-fixed", "horizon": 6, "Q": 1.0, "R": 1.0, "input_bounds": mode},
+        "simulation": {"x0": [0.8, 0.2], "steps": 25, "runs": 40},
+    })
+
+
+@pytest.mark.parametrize("mode", ["null-gain", "open-loop"])
+def test_hard_input_bound_holds_in_every_run(mode):
+    run = sm.run_case(_hard_input_case(mode), workers=1, keep_trajectories=40)
+    U = np.array([r.u for r in run.result.records])
+    assert U[:, :, 0].max() <= 0.05 + 1e-9                  # with probability 1, not 1 - p
+    assert run.document["infeasible_steps"] == 0 and run.document["fallback_steps"] == 0
+    if mode == "null-gain":
+        np.testing.assert_allclose(run.design.K[0], 0.0)     # H K_bar = 0
+    else:
+        d = run.design
+        Phi, _ = d.sigma_matrices()
+        ST, QT = sla.block_diag(d.S_L, d.S), sla.block_diag(d.Q_L, d.Q)
+        assert np.linalg.eigvalsh(QT - ST + Phi.T @ ST @ Phi).max() <= 0     # (5.17)
+
+
+def test_probabilistic_inputs_can_violate_but_rarely():
+    run = sm.run_case(_hard_input_case("probabilistic"), runs=200, workers=2)
+    row = [r for r in run.document["constraints"] if r["kind"] == "input"][0]
+    assert row["violation_rate"] <= row["p"]
+
+
+def test_hard_input_preconditions_are_named():
+    with pytest.raises(ValueError, match="^controller.input_bounds: the open-loop option .* needs A stable"):
+        sm.cases.methods.get_method("psmpc-of-fixed").build(_hard_input_case("open-loop", A=((1.1, 0.3), (0.0, 0.7))))
+    case = sm.builtin_case("of-double-integrator").with_controller(input_bounds="null-gain")
+    with pytest.raises(ValueError, match="^controller.input_bounds: null-gain needs a gain K with H K = 0"):
+        sm.cases.methods.get_method("psmpc-of-fixed").build(case)
+    with pytest.raises(ValueError, match="^controller.input_bounds: 'null-gain' is an option of psmpc-of-fixed only"):
+        sm.cases.methods.get_method("psmpc").build(sm.builtin_case("double-integrator").with_controller(input_bounds="null-gain"))

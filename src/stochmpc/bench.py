@@ -17,22 +17,16 @@ import numpy as np
 
 from .cases import builtin_case
 from .cases.runner import scenario_for
-from .sim.closed_loop import noise_sequence
+from .sim.closed_loop import noise_sequence, simulate
 
 THESIS_S = {("psmpc-fixed", "academic"): 0.076}
 
 
 def _closed_loop_times(scenario, steps: int, seed: int = 0) -> np.ndarray:
-    """Step times (s) of one closed loop of ``steps`` steps."""
-    ctrl = scenario.controller_factory()
-    w = noise_sequence(scenario.noise, np.random.SeedSequence(seed), steps)
-    x, times = scenario.x0.copy(), []
-    for t in range(steps):
-        t0 = time.perf_counter()
-        u = ctrl.step(x)
-        times.append(time.perf_counter() - t0)
-        x = scenario.system.step(x, u, w[t])
-    return np.array(times)
+    """Step times (s) of one closed loop of ``steps`` steps (the simulator's own timing)."""
+    import dataclasses
+
+    return simulate(dataclasses.replace(scenario, steps=steps), np.random.SeedSequence(seed)).step_times
 
 
 def cvxpy_reset_problem(design, constraints_from: int = 0):
@@ -140,6 +134,14 @@ def run_bench(json_path=None, quick: bool = False) -> dict:
               f"{entry['ours']['p95_ms']:7.3f}) | cvxpy compiled once {entry['cvxpy_compiled_once']['median_ms']:8.3f} ms"
               f" -> {entry['speedup_vs_cvxpy']:5.1f}x | DAQP floor {entry['solver_floor_daqp_s1']['median_ms']:.3f} ms"
               + (f" | thesis {entry['thesis_s'] * 1e3:.0f} ms" if entry["thesis_s"] else ""))
+    for method, case_name, steps, reps in (("psmpc-of-fixed", "of-double-integrator", 25, 25),
+                                           ("psmpc-of", "of-double-integrator", 25, 2)):
+        _, scenario = scenario_for(builtin_case(case_name), method)
+        ours = np.concatenate([_closed_loop_times(scenario, steps, seed) for seed in range(2 if quick else reps)])
+        entry = {"method": method, "case": case_name, "ours": _stats(ours), "cvxpy_compiled_once": None,
+                 "solver_floor_daqp_s1": None, "speedup_vs_cvxpy": None, "ratio_to_floor": None, "thesis_s": None}
+        entries.append(entry)
+        print(f"{method:14s} {case_name:20s} ours {entry['ours']['median_ms']:8.3f} ms (p95 {entry['ours']['p95_ms']:7.3f})")
     doc = {"machine": platform.machine(), "python": platform.python_version(), "entries": entries}
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)

@@ -23,7 +23,7 @@ class Method:
 
 
 # map design-level argument names to case-file fields
-_FIELDS = {"Q_L": "controller.Q_L", "system.C": "system.C",
+_FIELDS = {"Q_L": "controller.Q_L", "system.C": "system.C", "input_bounds": "controller.input_bounds",
            "B": "system.B", "Q": "controller.Q", "R": "controller.R", "N": "controller.horizon",
            "tightening": "controller.tightening", "epsilon": "controller.epsilon",
            "terminal_noise_scale": "controller.terminal_noise_scale", "K": "controller",
@@ -42,7 +42,10 @@ def _design_from_case(case, variant: str) -> PSMPCDesign:
                                            terminal_noise_scale=c.terminal_noise_scale, Q_L=c.Q_L)
             return design_psmpc_of(case.system, case.noise, case.measurement_noise, list(case.constraints), c.Q, c.R,
                                    c.horizon, tightening=c.tightening, terminal_noise_scale=c.terminal_noise_scale,
-                                   Q_L=c.Q_L)
+                                   Q_L=c.Q_L, input_bounds=c.input_bounds)
+        if c.input_bounds != "probabilistic":
+            raise InputError("controller.input_bounds", f"{c.input_bounds!r} is an option of psmpc-of-fixed only "
+                             "(§5.4.3); other methods treat input constraints as chance constraints")
         return design_psmpc(case.system, case.noise, list(case.constraints), c.Q, c.R, c.horizon,
                             variant=variant, tightening=c.tightening, epsilon=c.epsilon,
                             terminal_noise_scale=c.terminal_noise_scale)

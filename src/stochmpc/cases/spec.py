@@ -28,7 +28,8 @@ TOP_KEYS = {"name", "description", "section", "system", "noise", "measurement_no
 SYSTEM_KEYS = {"A", "B", "Bw", "C"}
 NOISE_KEYS = {"distribution", "cov", "bound", "df", "samples"}
 CONSTRAINT_KEYS = {"kind", "a", "b", "p", "lower", "upper", "name"}
-CONTROLLER_KEYS = {"method", "horizon", "Q", "R", "Q_L", "tightening", "epsilon", "terminal_noise_scale"}
+CONTROLLER_KEYS = {"method", "horizon", "Q", "R", "Q_L", "tightening", "epsilon", "terminal_noise_scale",
+                   "input_bounds"}
 SIMULATION_KEYS = {"x0", "steps", "runs", "seed", "constraints_from"}
 TIGHTENINGS = ("gaussian", "cantelli", "quantile")
 
@@ -43,6 +44,7 @@ class ControllerSpec:
     epsilon: float = 0.2
     terminal_noise_scale: float = 1.0
     Q_L: np.ndarray | None = None
+    input_bounds: str = "probabilistic"
 
 
 @dataclass(frozen=True)
@@ -192,7 +194,15 @@ def _parse_controller(t: dict, system: LinearSystem) -> ControllerSpec:
         Q=weight_matrix("controller.Q", t.get("Q", 1.0), system.n, definite=False),
         R=weight_matrix("controller.R", t.get("R", 1.0), system.m, definite=True),
         tightening=tight, epsilon=eps, terminal_noise_scale=scale,
-        Q_L=weight_matrix("controller.Q_L", t["Q_L"], system.n, definite=True) if "Q_L" in t else None)
+        Q_L=weight_matrix("controller.Q_L", t["Q_L"], system.n, definite=True) if "Q_L" in t else None,
+        input_bounds=_input_bounds(t.get("input_bounds", "probabilistic")))
+
+
+def _input_bounds(value) -> str:
+    options = ("probabilistic", "null-gain", "open-loop")
+    if value not in options:
+        raise InputError("controller.input_bounds", f"must be one of {', '.join(options)}, got {value!r}")
+    return value
 
 
 def _parse_simulation(t: dict, system: LinearSystem) -> SimulationSpec:

@@ -68,9 +68,11 @@ class OutputFeedbackPSMPC:
         """u_t from the measurement y_t; then the observer update (5.4) gives x_hat_{t+1}."""
         d = self.design
         y = as_vector("y", y, d.C.shape[0])
-        u = self._inner.step(self._x_hat)                                              # (5.5)
-        self._x_hat = d.A @ self._x_hat + d.B @ u + d.L @ (y - d.C @ self._x_hat)       # (5.4)
-        return u
+        u_hat = self._inner.step(self._x_hat)                                          # (5.5)
+        # open-loop input (§5.4.3): the plant gets u_bar, the observer the feedback input u_hat
+        u = self._inner._prev.ubar0 if d.input_mode == "open-loop" else u_hat
+        self._x_hat = d.A @ self._x_hat + d.B @ u_hat + d.L @ (y - d.C @ self._x_hat)   # (5.4)
+        return np.array(u, dtype=float)
 
 
 class OptimisedOutputFeedbackPSMPC:

@@ -48,12 +48,13 @@ class OutputFeedbackDesign(PSMPCDesign):
     Sigma_table: np.ndarray | None = None    # Sigma^{(J)}, shape (J+N+1, 2n, 2n)
     Sigma_bar: np.ndarray | None = None      # (5.22)
     measurement_noise: dict | None = None
+    input_mode: str = "probabilistic"     # §5.4.3 option for the input constraints
 
     FORMAT = "stochmpc.OutputFeedbackDesign/1"
 
     def sigma_matrices(self):
-        """(Phi, Psi) of (5.9) with the constant gains (5.39)."""
-        return sigma_dynamics(self.A, self.B, self.Bw, self.C, self.K, self.L)
+        """(Phi, Psi) of (5.9) with the constant gains (5.39) (open-loop input: §5.4.3's modified Phi)."""
+        return sigma_dynamics(self.A, self.B, self.Bw, self.C, self.K, self.L, self.input_mode == "open-loop")
 
     def theorem1(self) -> dict:
         """Theorem 2's condition (5.26)-(5.27) and its asymptotic bound (5.28), for constant gains."""
@@ -62,12 +63,14 @@ class OutputFeedbackDesign(PSMPCDesign):
     def summary(self) -> str:
         cert = self.theorem1()
         return "\n".join([
-            f"output-feedback p-SMPC design (constant gains, {self.tightening} tightening), N = {self.N}",
+            f"output-feedback p-SMPC design ({'optimised' if self.variant == 'of-optimised' else 'constant'} gains, "
+            f"{self.tightening} tightening, inputs {self.input_mode}), N = {self.N}",
             f"  K_bar = {np.array2string(self.K, precision=4)}",
             f"  L_bar = {np.array2string(self.L, precision=4)}",
             f"  spectral radius of Phi (5.39) = {spectral_radius(self.sigma_matrices()[0]):.4f}",
             f"  terminal set: {self.terminal_H.shape[0]} half-spaces, inner radius {cert['sigma_bar']:.4g}",
-            f"  Theorem 2 (5.26): {'holds' if cert['holds'] else 'does not hold'} "
+            f"  {'Corollary 1 (5.38)' if self.variant == 'of-optimised' else 'Theorem 2 (5.26)'}: "
+            f"{'holds' if cert['holds'] else 'does not hold'} "
             f"(lhs {cert['lhs']:.4g} vs min(sigma_bar^2, lambda_min(Sigma_bar)) {cert['rhs']:.4g})",
             f"  asymptotic bound (5.28) on |x_bar|^2 + tr Sigma (rho -> 1): {cert['bound']:.4g}",
         ])
@@ -75,10 +78,15 @@ class OutputFeedbackDesign(PSMPCDesign):
     __str__ = summary
 
 
-def sigma_dynamics(A, B, Bw, C, K, L):
-    """Phi, Psi of (5.9): sigma+ = Phi sigma + Psi [w; v]."""
+def sigma_dynamics(A, B, Bw, C, K, L, open_loop_input: bool = False):
+    """Phi, Psi of (5.9): sigma+ = Phi sigma + Psi [w; v].
+
+    With ``open_loop_input`` (§5.4.3, third option) the plant gets u = u_bar while the observer is
+    driven by u_hat = u_bar + K (x_hat - x_bar); then e+ = (A - L C) e - B K eps + Bw w - L v (the
+    thesis prints +B K in that block; the sign follows from e = x - x_hat).
+    """
     n = A.shape[0]
-    Phi = np.block([[A - L @ C, np.zeros((n, n))], [L @ C, A + B @ K]])
+    Phi = np.block([[A - L @ C, -B @ K if open_loop_input else np.zeros((n, n))], [L @ C, A + B @ K]])
     Psi = np.block([[Bw, -L], [np.zeros((n, Bw.shape[1])), L]])
     return Phi, Psi
 
@@ -107,7 +115,8 @@ def _lyap(M, Qm):
 
 def design_psmpc_of(system: LinearSystem, noise: NoiseModel, measurement_noise: NoiseModel,
                     constraints: list[ChanceConstraint], Q, R, N: int, tightening: str = "gaussian",
-                    terminal_noise_scale: float = 1.0, Q_L=None) -> OutputFeedbackDesign:
+                    terminal_noise_scale: float = 1.0, Q_L=None,
+                    input_bounds: str = "probabilistic") -> OutputFeedbackDesign:
     """Design output-feedback p-SMPC with constant gains (p-SMPCc, §5.4.2).
 
     Parameters
@@ -126,6 +135,13 @@ def design_psmpc_of(system: LinearSystem, noise: NoiseModel, measurement_noise: 
         f(p) of (5.13); ``quantile`` needs Gaussian w and v (it is then exact).
     terminal_noise_scale : float
         W_bar = scale W, V_bar = 2 scale V (>= V^D of Assumption 1), scale >= 1.
+    input_bounds : {"probabilistic", "null-gain", "open-loop"}
+        The three options of §5.4.3 for the input constraints:
+        - ``probabilistic``: chance constraints (5.3); use a small p for near-hard bounds;
+        - ``null-gain``: K_bar with H K_bar = 0 (H = the input constraint rows), so H u_t = H u_bar_t
+          and the input constraints hold with probability 1; needs a gain K = N_H K' (N_H spanning
+          null(H)) that stabilises sqrt(2)(A + B K) (Assumption 1);
+        - ``open-loop``: u_t = u_bar_t (no feedback on the plant input), H u_bar_t <= b; needs A stable.
     """
     if system.C is None:
         raise InputError("system.C", "output feedback needs the output matrix C")
@@ -151,12 +167,21 @@ def design_psmpc_of(system: LinearSystem, noise: NoiseModel, measurement_noise: 
         raise InputError("tightening", "quantile tightening for output feedback is available for Gaussian w and v "
                          "(where it is exact); use 'cantelli' for other distributions")
     rule = "gaussian" if tightening == "quantile" else tightening
+    if input_bounds not in ("probabilistic", "null-gain", "open-loop"):
+        raise InputError("input_bounds", f"unknown option {input_bounds!r}; one of probabilistic, null-gain, open-loop")
     system.require_stabilisable()
 
     A, B, Bw, C = system.A, system.B, system.Bw, system.C
     W_bar, V_bar = scale * noise.cov, 2.0 * scale * V
     K, L = assumption1_gains(A, B, Bw, C, Q, R, W_bar, V_bar)
-    Phi, Psi = sigma_dynamics(A, B, Bw, C, K, L)
+    H_in = np.array([c.a for c in constraints if c.kind == "input"]).reshape(-1, m)
+    if input_bounds == "null-gain":
+        K = _null_gain(A, B, Q, R, H_in)
+    if input_bounds == "open-loop" and spectral_radius(A) >= 1:
+        raise InputError("input_bounds", f"the open-loop option (u = u_bar) needs A stable (spectral radius "
+                         f"{spectral_radius(A):.4g})")
+    open_loop = input_bounds == "open-loop"
+    Phi, Psi = sigma_dynamics(A, B, Bw, C, K, L, open_loop)
     if spectral_radius(Phi) >= 1:
         raise InputError("system.C", "the error system (5.9) is not stable with the Assumption 1 gains")
     Omega = sla.block_diag(noise.cov, V)
@@ -165,8 +190,8 @@ def design_psmpc_of(system: LinearSystem, noise: NoiseModel, measurement_noise: 
     P_est = _lyap(AL, Bw @ noise.cov @ Bw.T + L @ V @ L.T)                     # Sigma_11 fixed point
     Sigma_bar = _lyap(Phi, Psi @ Omega_bar @ Psi.T)                             # (5.22)
     # terminal weights (5.37), which imply (5.17) (Lemma 4)
-    S = _lyap(np.sqrt(2) * AK.T, Q + K.T @ R @ K)
-    S_L = _lyap(np.sqrt(2) * AL.T, Q_L + 2 * C.T @ L.T @ S @ L @ C)
+    Qbar = Q if open_loop else Q + K.T @ R @ K       # with u = u_bar the input has no variance term
+    S, S_L = _terminal_weights(AK, AL, B, C, K, L, Qbar, Q_L, open_loop)
 
     length = _table_length(Phi, N)
     Sig = np.zeros((length + N + 1, 2 * n, 2 * n))
@@ -182,16 +207,17 @@ def design_psmpc_of(system: LinearSystem, noise: NoiseModel, measurement_noise: 
     fs = np.array([f_factor(rule, p) for p in ps])
     fu = np.array([f_factor(rule, p) for p in pu])
     var_s = np.einsum("ri,tij,rj->tr", Gs, X_table[: length + 1], Gs)
-    var_u = np.einsum("si,tij,sj->ts", Cu @ K, S22[: length + 1], Cu @ K)        # (5.12)
+    Ku = np.zeros_like(K) if open_loop else K          # the plant input's feedback gain
+    var_u = np.einsum("si,tij,sj->ts", Cu @ Ku, S22[: length + 1], Cu @ Ku)      # (5.12)
     T_s = np.maximum.accumulate(fs * np.sqrt(np.maximum(var_s, 0)), axis=0)      # (5.13)
     T_u = np.maximum.accumulate(fu * np.sqrt(np.maximum(var_u, 0)), axis=0)
     Xbar = II @ Sigma_bar @ II.T                                                 # (5.24)
-    Ubar = K @ Sigma_bar[n:, n:] @ K.T
+    Ubar = Ku @ Sigma_bar[n:, n:] @ Ku.T
     term_s = np.maximum(fs * np.sqrt(np.einsum("ri,ij,rj->r", Gs, Xbar, Gs)), T_s[-1])     # (5.23a)
     term_u = np.maximum(fu * np.sqrt(np.einsum("si,ij,sj->s", Cu, Ubar, Cu)), T_u[-1])     # (5.23b)
     Xf = _terminal_set(AK, K, Gs, hs - term_s, Cu, hu - term_u, srcs, srcu)
 
-    Q_T = sla.block_diag(Q_L, Q + K.T @ R @ K)
+    Q_T = sla.block_diag(Q_L, Qbar)
     S_T = sla.block_diag(S_L, S)
     jv = np.array([sum(np.trace(Q_T @ Sig[min(J + k, len(Sig) - 1)]) for k in range(N))
                    + np.trace(S_T @ Sig[min(J + N, len(Sig) - 1)]) for J in range(length + 1)])   # (5.18)
@@ -207,7 +233,59 @@ def design_psmpc_of(system: LinearSystem, noise: NoiseModel, measurement_noise: 
         terminal_H=Xf.H.copy(), terminal_h=Xf.h.copy(), jv=jv, gains_s1=np.repeat(K[None], N, axis=0),
         cov_table=X_table, noise=noise.to_dict(),
         C=C.copy(), V=V.copy(), L=L, Q_L=Q_L, S_L=S_L, P_estimation=P_est, Sigma_table=Sig, Sigma_bar=Sigma_bar,
-        measurement_noise=measurement_noise.to_dict())
+        measurement_noise=measurement_noise.to_dict(), input_mode=input_bounds)
+
+
+def _null_gain(A, B, Q, R, H):
+    """K = N_H K' with H K = 0 and sqrt(2)(A + B K) stable (§5.4.3, second option, with Assumption 1)."""
+    if H.shape[0] == 0:
+        raise InputError("input_bounds", "null-gain needs input constraints (their rows are H)")
+    N_H = sla.null_space(H)
+    n = A.shape[0]
+    if N_H.shape[1] == 0:
+        K = np.zeros((B.shape[1], n))
+    else:
+        BN = B @ N_H
+        try:
+            Kr, _ = lqr_gain(np.sqrt(2) * A, np.sqrt(2) * BN, Q, N_H.T @ R @ N_H)
+        except (np.linalg.LinAlgError, ValueError):
+            Kr = None
+        K = None if Kr is None else N_H @ Kr
+    if K is None or spectral_radius(np.sqrt(2) * (A + B @ K)) >= 1:
+        raise InputError("input_bounds", "null-gain needs a gain K with H K = 0 that stabilises sqrt(2)(A + B K); "
+                         "with these input constraints none exists (use 'probabilistic' with a small p)")
+    return K
+
+
+def _terminal_weights(AK, AL, B, C, K, L, Qbar, Q_L, open_loop: bool):
+    """S, S_L with Q_bar_T - S_T + Phi' S_T Phi <= 0, S_T = diag(S_L, S), (5.17).
+
+    Closed-loop input: the Lyapunov equalities (5.37) with the sqrt(2)-scaled matrices, which imply
+    (5.17) by Lemma 4. Open-loop input (§5.4.3): Phi couples both ways, and the Lemma 4 route is
+    too conservative, so (5.17) is solved directly as an LMI in (S_L, S), minimising tr S_T.
+    """
+    if not open_loop:
+        S = _lyap(np.sqrt(2) * AK.T, Qbar)
+        return S, _lyap(np.sqrt(2) * AL.T, Q_L + 2 * C.T @ L.T @ S @ L @ C)
+    import cvxpy as cp
+
+    n = AK.shape[0]
+    Phi = np.block([[AL, -B @ K], [L @ C, AK]])
+    SL, S = cp.Variable((n, n), symmetric=True), cp.Variable((n, n), symmetric=True)
+    ST = cp.bmat([[SL, np.zeros((n, n))], [np.zeros((n, n)), S]])
+    QT = sla.block_diag(Q_L, Qbar)
+    M = ST - QT - Phi.T @ ST @ Phi
+    margin = 1e-6 * max(1.0, float(np.trace(QT)))     # strict, so that solver tolerance cannot break (5.17)
+    prob = cp.Problem(cp.Minimize(cp.trace(SL) + cp.trace(S)),
+                      [0.5 * (M + M.T) >> margin * np.eye(2 * n), SL >> 0, S >> 0])
+    try:
+        prob.solve(solver=cp.CLARABEL)
+    except cp.error.SolverError:
+        prob = None
+    if prob is None or prob.status != cp.OPTIMAL:
+        raise InputError("input_bounds", "the open-loop option admits no block-diagonal terminal weights "
+                         "satisfying (5.17) with these gains")
+    return 0.5 * (S.value + S.value.T), 0.5 * (SL.value + SL.value.T)
 
 
 def theorem2_certificate(design) -> dict:
@@ -217,7 +295,8 @@ def theorem2_certificate(design) -> dict:
     the asymptotic bound of (5.28) on |x_bar|^2 + tr Sigma is (N + beta/alpha) omega / alpha.
     """
     Phi, Psi = design.sigma_matrices()
-    Omega = sla.block_diag(design.W, design.V)
+    # Corollary 1 (5.38) for the optimised variant: Omega^D = diag(W, V^D) and Sigma_bar^D
+    Omega = sla.block_diag(design.W, (2.0 if design.variant == "of-optimised" else 1.0) * design.V)
     S_T = sla.block_diag(design.S_L, design.S)
     alpha = min(float(np.linalg.eigvalsh(design.Q).min()),
                 1.0 / float(np.trace(np.linalg.inv(design.Q) + np.linalg.inv(design.Q_L))))

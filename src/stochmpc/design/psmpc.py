@@ -45,7 +45,8 @@ from ..noise import NoiseModel, make_noise
 from ..sets import EmptyTerminalSet, Polytope, maximal_positive_invariant
 
 VARIANTS = ("fixed", "optimised")
-_SCALAR_FIELDS = ("variant", "tightening", "noise", "measurement_noise", "N", "epsilon", "terminal_noise_scale")
+_SCALAR_FIELDS = ("variant", "tightening", "noise", "measurement_noise", "N", "epsilon", "terminal_noise_scale",
+                  "input_mode")
 _JSON_FIELDS = ("noise", "measurement_noise")
 CONVERGENCE_TOL = 1e-6
 MAX_TABLE = 600

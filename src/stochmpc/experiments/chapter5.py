@@ -201,6 +201,11 @@ def exp_table51(ctx: Context) -> dict:
                 X[:, :, 0].var(axis=0).max(), X[:, :, 1].var(axis=0).max(), U[:, :, 0].var(axis=0).max())
         for q, o, t in zip(QUANTITIES, ours, THESIS_TABLE51[label]):
             rows.append(row(q, o, t, method=method, variant=label, runs=run.result.runs))
+        cert = run.design.theorem1()
+        rows.append(row("asymptotic bound (5.28) on |x_bar|^2 + tr Sigma (rho -> 1)", cert["bound"], None,
+                        method=method, variant=label, condition_holds=int(cert["holds"])))
+        rows.append(row("Monte Carlo E|x|^2 over the second half of the run", run.document["mean_square_state"],
+                        None, method=method, variant=label))
     return experiment("table-5.1", "Dynamic behaviour of output-feedback p-SMPC (§5.7)", rows, [],
                       "Overshoot: the extreme of the sample-mean trajectory beyond 0, opposite in sign to its largest "
                       "excursion and after it. Variances are sample variances over the runs at each k, maximised over k.")
