@@ -162,6 +162,8 @@ def test_lmi_feasible_set_is_inside_the_constant_gain_one(lmi_pair):
             c_fix._inner.reset()
             assert c_fix._inner._solve_reset(x0, 0) is not None, x0         # p-SMPCl region within p-SMPCc's
     assert tested >= 2
+    c_opt.reset()
+    assert c_opt._solve(np.array([-4.0, 2.3]), c_opt._S11_pred, zero, 0, "reset") is None   # x2 <= 2 at k = 0
 
 
 def test_lmi_plan_check_and_fallback(lmi_pair, monkeypatch):

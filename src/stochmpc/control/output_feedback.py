@@ -276,8 +276,9 @@ class OptimisedOutputFeedbackPSMPC:
     def _admissible(self, plan, t, tol=1e-6) -> bool:
         """(5.32), (5.19), (5.34) on the exact bound recursion (5.29) of the plan."""
         d = self.design
+        first = 0 if plan["strategy"] == "reset" else 1     # a reset must admit the state constraint at k = 0 too
         for k in range(d.N):
-            if k >= 1 and t + k >= self.constraints_from and len(d.state_rows):
+            if k >= first and t + k >= self.constraints_from and len(d.state_rows):
                 X = plan["S11s"][k] + plan["S22s"][k]
                 rhs = d.state_offset - d.state_slope * np.einsum("ri,ij,rj->r", d.state_rows, X, d.state_rows)
                 if np.any(d.state_rows @ plan["xs"][k] > rhs + tol * np.maximum(1, np.abs(rhs))):
