@@ -233,3 +233,20 @@ def test_hard_input_preconditions_are_named():
         sm.cases.methods.get_method("psmpc-of-fixed").build(case)
     with pytest.raises(ValueError, match="^controller.input_bounds: 'null-gain' is an option of psmpc-of-fixed only"):
         sm.cases.methods.get_method("psmpc").build(sm.builtin_case("double-integrator").with_controller(input_bounds="null-gain"))
+
+
+@pytest.mark.slow
+def test_lmi_runs_with_fewer_outputs_than_states():
+    case = case_from_dict({
+        "name": "partial-lmi",
+        "system": {"A": [[1.05, 0.4], [0.0, 0.9]], "B": [[0.0], [1.0]], "C": [[1.0, 0.0]]},
+        "noise": {"distribution": "gaussian", "cov": [[0.001, 0.0], [0.0, 0.001]]},
+        "measurement_noise": {"distribution": "gaussian", "cov": [[0.001]]},
+        "constraints": [{"kind": "state", "a": [1.0, 0.0], "b": 1.0, "p": 0.2},
+                        {"kind": "input", "lower": [-2.0], "upper": [2.0], "p": 0.1}],
+        "controller": {"method": "psmpc-of", "horizon": 6, "Q": 1.0, "R": 1.0, "tightening": "gaussian",
+                       "terminal_noise_scale": 1.2},
+        "simulation": {"x0": [0.5, 0.0], "steps": 12, "runs": 3},
+    })
+    run = sm.run_case(case, workers=1)
+    assert run.document["infeasible_steps"] == 0 and run.document["fallback_steps"] == 0

@@ -87,7 +87,8 @@ class OptimisedOutputFeedbackPSMPC:
     converge (gap tr(M M_tilde)/n - 1 about 8 after 12 iterations; larger weights stall the
     solver), and M is singular whenever p < n. We use the convex-concave procedure on the same
     pair instead:
-    * iteration j fixes M_tilde_k = (M_lin)^{-1}, with M_lin = (1 + ``growth``) M_k^{(j-1)} + delta I;
+    * iteration j fixes M_tilde_k = (M_lin)^{-1}, with M_lin = (1 + ``growth``) M_k^{(j-1)} + delta I and
+      delta = 1e-3 lambda_max(M_k^{(j-1)}) (M has rank p < n when fewer outputs than states);
     * it imposes the linear constraint M_k <= M_lin, which makes the M_tilde term of (5.65)
       conservative;
     * it runs at most ``iterations`` times, stopping when the cost improves by less than
@@ -316,7 +317,8 @@ class OptimisedOutputFeedbackPSMPC:
         for _ in range(self.iterations):
             for k in range(d.N):
                 Mk = 0.5 * (guess[k] + guess[k].T)
-                lin = (1.0 + self.growth) * Mk + 1e-9 * max(1.0, np.trace(Mk)) * np.eye(n)
+                # delta I keeps M_lin invertible when M has rank p < n (conservative: M <= M_lin)
+                lin = (1.0 + self.growth) * Mk + 1e-3 * max(1e-12, float(np.linalg.eigvalsh(Mk).max())) * np.eye(n)
                 P["Mlin"][k].value = lin
                 P["Mt"][k].value = np.linalg.inv(lin)
             try:
