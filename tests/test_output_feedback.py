@@ -63,8 +63,24 @@ def test_design_validation(of_plant):
         design_psmpc_of(sm.LinearSystem(system.A, system.B), w, v, cons, 1.0, 0.01, 9)
     with pytest.raises(ValueError, match="^measurement_noise.cov: must be positive definite"):
         design_psmpc_of(system, w, sm.make_noise("gaussian", np.zeros((2, 2))), cons, 1.0, 0.01, 9)
-    with pytest.raises(ValueError, match="^tightening: quantile tightening for output feedback"):
-        design_psmpc_of(system, w, sm.make_noise("uniform", 1e-4 * np.eye(2)), cons, 1.0, 0.01, 9, tightening="quantile")
+    with pytest.raises(ValueError, match="^tightening: unknown rule"):
+        design_psmpc_of(system, w, v, cons, 1.0, 0.01, 9, tightening="chebyshev")
+
+
+def test_quantile_tables_reduce_to_the_covariance_for_gaussian_laws(of_plant):
+    # the lattice path sums Gaussian terms in closed form: its tables must equal f * sqrt(b' X^(J) b)
+    system, w, v, cons = of_plant
+    import stochmpc.design.output_feedback as of
+
+    closed = design_psmpc_of(system, w, v, cons, 1.0, 0.01, 9, tightening="gaussian")
+    saved = of.GaussianNoise
+    of.GaussianNoise = type("NotGaussian", (), {})        # force the term-by-term path
+    try:
+        lattice = design_psmpc_of(system, w, v, cons, 1.0, 0.01, 9, tightening="quantile")
+    finally:
+        of.GaussianNoise = saved
+    np.testing.assert_allclose(lattice.state_rhs, closed.state_rhs, atol=1e-9)
+    np.testing.assert_allclose(lattice.input_rhs, closed.input_rhs, atol=1e-9)
 
 
 def test_design_round_trip(of_plant, tmp_path):
@@ -97,6 +113,18 @@ def test_closed_loop_with_partial_non_gaussian_measurements_keeps_violations_bel
     for row in run.document["constraints"]:
         assert row["violation_rate"] <= row["p"]
         assert row["violation_rate_by_step"][2] <= row["p"]        # the constraint binds at t = 2
+
+
+@pytest.mark.slow
+def test_quantile_output_feedback_is_exact_with_non_gaussian_noise():
+    raw = dict(_partial_measurement_case(runs=2000).raw)          # uniform w, triangular v
+    raw["controller"] = {**raw["controller"], "tightening": "quantile"}
+    run = sm.run_case(case_from_dict(raw), workers=2)
+    row = run.document["constraints"][0]
+    k = round(row["violation_rate_by_step"][2] * 2000)
+    lo, hi = sm.sim.clopper_pearson(k, 2000, 0.99)
+    assert lo <= row["p"] <= hi
+    assert run.document["fallback_steps"] == 0
 
 
 @pytest.mark.slow

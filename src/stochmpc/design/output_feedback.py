@@ -15,8 +15,10 @@ Choices where the thesis is silent:
   the number J of steps since the last reset: Sigma^{(J)} = Phi^J diag(P, 0) Phi'^J + sum_{i<J}
   Phi^i Psi Omega Psi' Phi'^i, and the tightening (5.13) and J_v (5.18) are tabulated in J.
 * Terminal weights S, S_L solve (5.37) with equality; by Lemma 4 they then satisfy (5.17).
-* Tightening ``quantile`` is exact for Gaussian w and v (it equals ``gaussian``); for other laws
-  use ``cantelli`` (distribution-free).
+* Tightening ``quantile`` computes the exact quantiles (2.22) of a' delta x after J steps. That is
+  a sum of independent terms: the stationary initial estimation error propagated by Phi^J, plus
+  the post-reset noise. It uses the lattice convolution of :mod:`stochmpc.chance.quantile`, one
+  convolution per J, with the history truncated where ||A_L^i|| falls below 1e-6.
 """
 
 from __future__ import annotations
@@ -163,10 +165,8 @@ def design_psmpc_of(system: LinearSystem, noise: NoiseModel, measurement_noise: 
         raise InputError("terminal_noise_scale", f"must be >= 1, got {scale:g}")
     if tightening not in ("gaussian", "cantelli", "quantile"):
         raise InputError("tightening", f"unknown rule {tightening!r}; one of gaussian, cantelli, quantile")
-    if tightening == "quantile" and not (isinstance(noise, GaussianNoise) and isinstance(measurement_noise, GaussianNoise)):
-        raise InputError("tightening", "quantile tightening for output feedback is available for Gaussian w and v "
-                         "(where it is exact); use 'cantelli' for other distributions")
-    rule = "gaussian" if tightening == "quantile" else tightening
+    gaussian_laws = isinstance(noise, GaussianNoise) and isinstance(measurement_noise, GaussianNoise)
+    rule = "gaussian" if (tightening == "quantile" and gaussian_laws) else tightening   # exact in closed form
     if input_bounds not in ("probabilistic", "null-gain", "open-loop"):
         raise InputError("input_bounds", f"unknown option {input_bounds!r}; one of probabilistic, null-gain, open-loop")
     system.require_stabilisable()
@@ -204,17 +204,25 @@ def design_psmpc_of(system: LinearSystem, noise: NoiseModel, measurement_noise: 
     S22 = Sig[:, n:, n:]
 
     (Gs, hs, ps, srcs), (Cu, hu, pu, srcu) = _split_constraints(system, constraints)
-    fs = np.array([f_factor(rule, p) for p in ps])
-    fu = np.array([f_factor(rule, p) for p in pu])
-    var_s = np.einsum("ri,tij,rj->tr", Gs, X_table[: length + 1], Gs)
     Ku = np.zeros_like(K) if open_loop else K          # the plant input's feedback gain
-    var_u = np.einsum("si,tij,sj->ts", Cu @ Ku, S22[: length + 1], Cu @ Ku)      # (5.12)
-    T_s = np.maximum.accumulate(fs * np.sqrt(np.maximum(var_s, 0)), axis=0)      # (5.13)
-    T_u = np.maximum.accumulate(fu * np.sqrt(np.maximum(var_u, 0)), axis=0)
     Xbar = II @ Sigma_bar @ II.T                                                 # (5.24)
     Ubar = Ku @ Sigma_bar[n:, n:] @ Ku.T
-    term_s = np.maximum(fs * np.sqrt(np.einsum("ri,ij,rj->r", Gs, Xbar, Gs)), T_s[-1])     # (5.23a)
-    term_u = np.maximum(fu * np.sqrt(np.einsum("si,ij,sj->s", Cu, Ubar, Cu)), T_u[-1])     # (5.23b)
+    if rule == "quantile":
+        # sigma-space rows: a' delta x = [a; a]' sigma (5.11), c' delta u = [0; K' c]' sigma (5.12)
+        laws = (noise, measurement_noise, noise.scaled(scale), measurement_noise.scaled(2.0 * scale))
+        T_s, term_s = _quantile_tables(np.hstack([Gs, Gs]), ps, Phi, Psi, AL, Bw, L, laws, length)
+        T_u, term_u = _quantile_tables(np.hstack([np.zeros_like(Cu @ Ku), Cu @ Ku]), pu, Phi, Psi, AL, Bw, L,
+                                       laws, length)
+    else:
+        fs = np.array([f_factor(rule, p) for p in ps])
+        fu = np.array([f_factor(rule, p) for p in pu])
+        var_s = np.einsum("ri,tij,rj->tr", Gs, X_table[: length + 1], Gs)
+        var_u = np.einsum("si,tij,sj->ts", Cu @ Ku, S22[: length + 1], Cu @ Ku)      # (5.12)
+        T_s = np.maximum.accumulate(fs * np.sqrt(np.maximum(var_s, 0)), axis=0)      # (5.13)
+        T_u = np.maximum.accumulate(fu * np.sqrt(np.maximum(var_u, 0)), axis=0)
+        term_s = fs * np.sqrt(np.einsum("ri,ij,rj->r", Gs, Xbar, Gs))                 # (5.23a)
+        term_u = fu * np.sqrt(np.einsum("si,ij,sj->s", Cu, Ubar, Cu))                 # (5.23b)
+    term_s, term_u = np.maximum(term_s, T_s[-1]), np.maximum(term_u, T_u[-1])
     Xf = _terminal_set(AK, K, Gs, hs - term_s, Cu, hu - term_u, srcs, srcu)
 
     Q_T = sla.block_diag(Q_L, Qbar)
@@ -234,6 +242,50 @@ def design_psmpc_of(system: LinearSystem, noise: NoiseModel, measurement_noise: 
         cov_table=X_table, noise=noise.to_dict(),
         C=C.copy(), V=V.copy(), L=L, Q_L=Q_L, S_L=S_L, P_estimation=P_est, Sigma_table=Sig, Sigma_bar=Sigma_bar,
         measurement_noise=measurement_noise.to_dict(), input_mode=input_bounds)
+
+
+def _quantile_tables(rows, ps, Phi, Psi, AL, Bw, L, laws, length):
+    """Exact quantile tightenings (2.22) of r' sigma_J after J = 0..length steps since a reset, and at W_bar.
+
+    sigma_0 = (e_0, 0) with e_0 = sum_{i>=0} AL^i (Bw w_{-i-1} - L v_{-i-1}) (stationary observer), so
+    r' sigma_J = sum_i r' Phi^J [AL^i [Bw, -L]; 0] xi_{-i-1} + sum_{i<J} r' Phi^{J-1-i} Psi xi_i, with
+    xi = (w, v) independent over time. Returns (table (length+1, rows), terminal (rows,)).
+    """
+    from ..chance.quantile import sum_quantile
+
+    w_law, v_law, w_bar, v_bar = laws
+    n, nw = AL.shape[0], Bw.shape[1]
+    E0 = np.hstack([Bw, -L])
+    T = np.zeros((length + 1, len(rows)))
+    term = np.zeros(len(rows))
+
+    def terms_of(coef_rows, wl, vl):
+        out = []
+        for c in coef_rows:
+            out += wl.projection_terms(c[:nw]) + vl.projection_terms(c[nw:])
+        return out
+
+    AL_pows = [np.eye(n)]
+    for _ in range(length - 1):
+        AL_pows.append(AL @ AL_pows[-1])
+    for j, (r, p) in enumerate(zip(rows, ps)):
+        level = 1.0 - p
+        PhiJ_r = r.copy()                   # r' Phi^J, built up over J
+        post = []                           # coefficient rows of the post-reset noise
+        for J in range(length + 1):
+            g = PhiJ_r[:n]                  # weight of e_0 in r' sigma_J
+            history = [E0.T @ (Ai.T @ g) for Ai in AL_pows]
+            T[J, j] = sum_quantile(terms_of(history + post, w_law, v_law), level, 2**14).value
+            post = [Psi.T @ PhiJ_r] + post   # the noise entering at the newest step
+            PhiJ_r = Phi.T @ PhiJ_r
+        # stationary sigma under (W_bar, V_bar): sum_{i>=0} Phi^i Psi xi_i (e_0 part has decayed)
+        stat = []
+        v_row = r.copy()
+        for _ in range(2 * length):
+            stat.append(Psi.T @ v_row)
+            v_row = Phi.T @ v_row
+        term[j] = sum_quantile(terms_of(stat, w_bar, v_bar), level, 2**14).value
+    return np.maximum.accumulate(T, axis=0), term
 
 
 def _null_gain(A, B, Q, R, H):
