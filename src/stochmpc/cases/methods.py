@@ -88,8 +88,8 @@ METHODS: dict[str, Method] = {
                           _build_fixed),
     "psmpc-of-fixed": Method("psmpc-of-fixed", "Ch. 5 §5.4.2",
                              "output feedback y = C x + v (needs system.C and [measurement_noise], V > 0); observer "
-                             "and control gains constant (Assumption 1), exact tightening (5.13); gaussian, cantelli, "
-                             "or quantile for Gaussian w and v",
+                             "and control gains constant (Assumption 1), exact tightening (5.13); gaussian, cantelli or "
+                             "quantile (2.22) of the noise laws; hard input bounds (input_bounds, §5.4.3)",
                              _build_of_fixed),
     "psmpc-of": Method("psmpc-of", "Ch. 5 §5.4.1, §5.6",
                        "output feedback y = C x + v (needs system.C and [measurement_noise], V > 0); observer and "
