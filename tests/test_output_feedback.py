@@ -170,6 +170,17 @@ def lmi_pair():
     return case, fixed, ffix, opt, fopt
 
 
+@pytest.mark.parametrize("suffix", [".json", ".npz"])
+def test_lmi_design_round_trip(lmi_pair, tmp_path, suffix):
+    _, _, _, opt, _ = lmi_pair
+    opt.save(tmp_path / f"d{suffix}")
+    back = sm.design.output_feedback.OutputFeedbackDesign.load(tmp_path / f"d{suffix}")
+    assert back.variant == "of-optimised" and back.input_mode == "probabilistic"
+    np.testing.assert_array_equal(back.state_rhs, opt.state_rhs)
+    np.testing.assert_array_equal(back.Sigma_bar, opt.Sigma_bar)
+    assert "Corollary 1" in str(back)
+
+
 def test_terminal_bound_is_block_diagonal_and_dominates(lmi_pair):
     _, fixed, _, opt, _ = lmi_pair
     n = opt.n

@@ -197,7 +197,8 @@ class PSMPCDesign:
         for name, cols in (("state_rows", n), ("input_rows", m), ("terminal_H", n)):
             kwargs[name] = kwargs[name].reshape(-1, cols)
         for name in ("state_rhs", "input_rhs"):
-            kwargs[name] = kwargs[name].reshape(len(kwargs["jv"]) if kwargs["variant"] != "optimised" else kwargs["N"], -1)
+            optimised = kwargs["variant"] in ("optimised", "of-optimised")
+            kwargs[name] = kwargs[name].reshape(kwargs["N"] if optimised else len(kwargs["jv"]), -1)
         return cls(**kwargs)
 
     def save(self, path) -> None:
