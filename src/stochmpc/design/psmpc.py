@@ -28,9 +28,7 @@ Choices where the thesis is silent, and departures:
 
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass, field, fields
-from pathlib import Path
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -43,18 +41,16 @@ from ..constraints import ChanceConstraint, check_dimensions
 from ..model import LinearSystem, lqr_gain, lyapunov_cost, spectral_radius, stationary_covariance
 from ..noise import NoiseModel, make_noise
 from ..sets import EmptyTerminalSet, Polytope, maximal_positive_invariant
+from .io import PersistentDesign
 
 VARIANTS = ("fixed", "optimised")
-_SCALAR_FIELDS = ("variant", "tightening", "noise", "measurement_noise", "N", "epsilon", "terminal_noise_scale",
-                  "input_mode")
-_JSON_FIELDS = ("noise", "measurement_noise")
 CONVERGENCE_TOL = 1e-6
 MAX_TABLE = 600
 QUANTILE_POINTS = 2**15
 
 
 @dataclass(frozen=True, eq=False)
-class PSMPCDesign:
+class PSMPCDesign(PersistentDesign):
     """Offline ingredients of p-SMPC. Arrays are read-only; build with :func:`design_psmpc`.
 
     Attributes
@@ -116,12 +112,9 @@ class PSMPCDesign:
     noise: dict = field(default_factory=dict)
 
     FORMAT = "stochmpc.PSMPCDesign/1"
-
-    def __post_init__(self):
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, np.ndarray):
-                v.setflags(write=False)
+    SCALAR_FIELDS = ("variant", "tightening", "noise", "measurement_noise", "N", "epsilon", "terminal_noise_scale",
+                     "input_mode")
+    JSON_FIELDS = ("noise", "measurement_noise")
 
     # ------------------------------------------------------------------ derived
     @property
@@ -175,54 +168,15 @@ class PSMPCDesign:
 
     __str__ = summary
 
-    # ------------------------------------------------------------------ persistence (no pickle)
-    def to_dict(self) -> dict:
-        out = {}
-        for f in fields(self):
-            v = getattr(self, f.name)
-            out[f.name] = v.tolist() if isinstance(v, np.ndarray) else v
-        out["format"] = self.FORMAT
-        return out
-
     @classmethod
-    def from_dict(cls, data: dict) -> PSMPCDesign:
-        if data.get("format") != cls.FORMAT:
-            raise InputError("design", "not a stochmpc p-SMPC design document")
-        kwargs = {}
-        for f in fields(cls):
-            v = data.get(f.name)
-            kwargs[f.name] = v if (v is None or f.name in _SCALAR_FIELDS) else np.array(v, dtype=float)
-        # empty tables keep their 2-D shape through JSON
+    def _fix_shapes(cls, kwargs: dict) -> None:
+        """Empty tables keep their 2-D shape through JSON."""
         n, m = len(kwargs["A"]), np.shape(kwargs["B"])[1]
         for name, cols in (("state_rows", n), ("input_rows", m), ("terminal_H", n)):
             kwargs[name] = kwargs[name].reshape(-1, cols)
         for name in ("state_rhs", "input_rhs"):
             optimised = kwargs["variant"] in ("optimised", "of-optimised")
             kwargs[name] = kwargs[name].reshape(kwargs["N"] if optimised else len(kwargs["jv"]), -1)
-        return cls(**kwargs)
-
-    def save(self, path) -> None:
-        """Write JSON (``.json``) or a NumPy archive (``.npz``, no pickled objects)."""
-        path = Path(path)
-        data = self.to_dict()
-        if path.suffix == ".npz":
-            arrays = {k: np.asarray(v) for k, v in data.items() if k not in _JSON_FIELDS and v is not None}
-            for k in _JSON_FIELDS:
-                arrays[k] = np.asarray(json.dumps(data.get(k)))
-            np.savez_compressed(path, **arrays)
-        else:
-            path.write_text(json.dumps(data))
-
-    @classmethod
-    def load(cls, path) -> PSMPCDesign:
-        path = Path(path)
-        if path.suffix == ".npz":
-            with np.load(path, allow_pickle=False) as z:
-                data = {k: z[k].tolist() for k in z.files}
-            for k in _JSON_FIELDS:
-                data[k] = json.loads(data[k]) if k in data else None
-            return cls.from_dict(data)
-        return cls.from_dict(json.loads(path.read_text()))
 
     def noise_model(self) -> NoiseModel:
         return make_noise(**self.noise)

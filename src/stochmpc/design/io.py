@@ -1,0 +1,74 @@
+"""Saving and loading designs without pickle: JSON, or a NumPy archive with ``allow_pickle=False``."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+
+from .._checks import InputError
+
+
+class PersistentDesign:
+    """Mixin for frozen dataclass designs: read-only arrays, ``to_dict``/``from_dict``, ``save``/``load``.
+
+    Subclasses set ``FORMAT`` (a document tag), ``SCALAR_FIELDS`` (fields kept as they are) and
+    ``JSON_FIELDS`` (dict fields stored as JSON text in ``.npz``), and may restore array shapes
+    in ``_fix_shapes``.
+    """
+
+    FORMAT = ""
+    SCALAR_FIELDS: tuple = ()
+    JSON_FIELDS: tuple = ()
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, np.ndarray):
+                v.setflags(write=False)
+
+    def to_dict(self) -> dict:
+        out = {f.name: (getattr(self, f.name).tolist() if isinstance(getattr(self, f.name), np.ndarray)
+                        else getattr(self, f.name)) for f in fields(self)}
+        out["format"] = self.FORMAT
+        return out
+
+    @classmethod
+    def _fix_shapes(cls, kwargs: dict) -> None:
+        """Restore shapes that JSON loses (empty 2-D arrays)."""
+
+    @classmethod
+    def from_dict(cls, data: dict):
+        if data.get("format") != cls.FORMAT:
+            raise InputError("design", f"not a {cls.FORMAT} document")
+        kwargs = {}
+        for f in fields(cls):
+            v = data.get(f.name)
+            kwargs[f.name] = v if (v is None or f.name in cls.SCALAR_FIELDS) else np.array(v, dtype=float)
+        cls._fix_shapes(kwargs)
+        return cls(**kwargs)
+
+    def save(self, path) -> None:
+        """Write JSON (``.json``) or a NumPy archive (``.npz``, no pickled objects)."""
+        path = Path(path)
+        data = self.to_dict()
+        if path.suffix == ".npz":
+            arrays = {k: np.asarray(v) for k, v in data.items() if k not in self.JSON_FIELDS and v is not None}
+            for k in self.JSON_FIELDS:
+                arrays[k] = np.asarray(json.dumps(data.get(k)))
+            np.savez_compressed(path, **arrays)
+        else:
+            path.write_text(json.dumps(data))
+
+    @classmethod
+    def load(cls, path):
+        path = Path(path)
+        if path.suffix == ".npz":
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k].tolist() for k in z.files}
+            for k in cls.JSON_FIELDS:
+                data[k] = json.loads(data[k]) if k in data else None
+            return cls.from_dict(data)
+        return cls.from_dict(json.loads(path.read_text()))
