@@ -7,8 +7,10 @@ from dataclasses import dataclass
 from functools import partial
 
 from .._checks import InputError
+from ..control.nominal import NominalMPC
 from ..control.output_feedback import OptimisedOutputFeedbackPSMPC, OutputFeedbackPSMPC
 from ..control.psmpc import FixedGainPSMPC, OptimisedGainPSMPC
+from ..design.nominal import design_nominal
 from ..design.output_feedback import design_psmpc_of, design_psmpc_of_lmi
 from ..design.psmpc import PSMPCDesign, design_psmpc
 
@@ -77,6 +79,17 @@ def _build_of_optimised(case):
     return design, partial(OptimisedOutputFeedbackPSMPC, design, case.simulation.x0, case.simulation.constraints_from)
 
 
+def _build_nominal(case):
+    c = case.controller
+    if c.input_bounds != "probabilistic":
+        raise InputError("controller.input_bounds", f"{c.input_bounds!r} is an option of psmpc-of-fixed only")
+    try:
+        design = design_nominal(case.system, list(case.constraints), c.Q, c.R, c.horizon)
+    except InputError as err:
+        raise InputError(_FIELDS.get(err.where, err.where), err.what) from None
+    return design, partial(NominalMPC, design, case.simulation.constraints_from)
+
+
 METHODS: dict[str, Method] = {
     "psmpc": Method("psmpc", "Ch. 3",
                     "state feedback; additive white noise with known covariance, any support; gains optimised "
@@ -91,6 +104,10 @@ METHODS: dict[str, Method] = {
                              "and control gains constant (Assumption 1), exact tightening (5.13); gaussian, cantelli or "
                              "quantile (2.22) of the noise laws; hard input bounds (input_bounds, §5.4.3)",
                              _build_of_fixed),
+    "nominal": Method("nominal", "§4.3.3",
+                      "state feedback; certainty-equivalent: constraints on the nominal prediction without "
+                      "tightening (p ignored), softened with an exact l1 penalty; hard input constraints",
+                      _build_nominal, family="nominal"),
     "psmpc-of": Method("psmpc-of", "Ch. 5 §5.4.1, §5.6",
                        "output feedback y = C x + v (needs system.C and [measurement_noise], V > 0); observer and "
                        "control gains optimised on-line (LMIs (5.61)-(5.69), convex-concave iterations for "

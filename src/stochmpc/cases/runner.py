@@ -44,7 +44,8 @@ def run_case(case: Case, method: str | None = None, *, runs: int | None = None, 
     seed = case.simulation.seed if seed is None else as_int("--seed", seed, minimum=0)
     result = monte_carlo(scenario, runs, seed, workers=workers, executor=executor, progress=progress,
                          keep_trajectories=keep_trajectories)
-    doc = result.document(case.name, method, strategies=get_method(method).family == "psmpc")
+    family = get_method(method).family
+    doc = result.document(case.name, method, strategies=family == "psmpc", softened=family == "nominal")
     return CaseRun(case, method, design, result, doc)
 
 

@@ -28,12 +28,15 @@ class StepInfo:
         No admissible input was found by the method's own problem.
     cost : float
         Optimal value J = J_m + J_v (3.17) of the plan applied (nan if none).
+    softened : bool
+        Soft-constrained methods (``nominal``): the plan needed slack on its state constraints.
     """
 
     strategy: str | None = None
     fallback: bool = False
     infeasible: bool = False
     cost: float = float("nan")
+    softened: bool = False
 
 
 @runtime_checkable

@@ -96,7 +96,7 @@ def simulate(scenario: Scenario, seed: np.random.SeedSequence, keep_trajectory: 
     u = np.zeros((sc.steps, m))
     x[0] = x0
     times = np.zeros(sc.steps)
-    counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0}
+    counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0, "softened": 0}
     clock = time.perf_counter
     for t in range(sc.steps):
         measurement = sc.system.C @ x[t] + v[t] if output_feedback else x[t]   # (5.1)
@@ -108,6 +108,7 @@ def simulate(scenario: Scenario, seed: np.random.SeedSequence, keep_trajectory: 
             counts[info.strategy] += 1
         counts["fallback"] += bool(info.fallback)
         counts["infeasible"] += bool(info.infeasible)
+        counts["softened"] += bool(getattr(info, "softened", False))
         x[t + 1] = sc.system.step(x[t], u[t], w[t])
     viol = np.array([c.value(x[:-1], u, sc.system) > c.b for c in sc.constraints]).reshape(len(sc.constraints), sc.steps)
     cost = float(np.einsum("ti,ij,tj->", x[:-1], sc.Q, x[:-1]) + np.einsum("ti,ij,tj->", u, sc.R, u))

@@ -55,13 +55,13 @@ class MonteCarloResult:
         return rows
 
     def totals(self) -> dict:
-        keys = ("reset", "predict", "fallback", "infeasible")
+        keys = ("reset", "predict", "fallback", "infeasible", "softened")
         return {k: int(sum(r.counts[k] for r in self.records)) for k in keys}
 
     def step_times(self) -> np.ndarray:
         return np.concatenate([r.step_times for r in self.records]) if self.records else np.zeros(0)
 
-    def document(self, case: str, method: str, strategies: bool = True) -> dict:
+    def document(self, case: str, method: str, strategies: bool = True, softened: bool = False) -> dict:
         """The result document of the contract (section 3)."""
         tot = self.totals()
         times = self.step_times() * 1e3
@@ -70,6 +70,7 @@ class MonteCarloResult:
             "constraints": self.constraint_rows(),
             "infeasible_steps": tot["infeasible"],
             "fallback_steps": tot["fallback"],
+            "softened_steps": tot["softened"] if softened else None,   # soft-constrained methods only
             "strategy_counts": {"reset": tot["reset"], "predict": tot["predict"]} if strategies else None,
             "step_time_ms": {"median": float(np.median(times)), "p95": float(np.percentile(times, 95)),
                              "max": float(times.max())} if times.size else None,
