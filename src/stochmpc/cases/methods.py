@@ -10,9 +10,11 @@ from .._checks import InputError
 from ..control.nominal import NominalMPC
 from ..control.output_feedback import OptimisedOutputFeedbackPSMPC, OutputFeedbackPSMPC
 from ..control.psmpc import FixedGainPSMPC, OptimisedGainPSMPC
+from ..control.robust import RobustMPC
 from ..design.nominal import design_nominal
 from ..design.output_feedback import design_psmpc_of, design_psmpc_of_lmi
 from ..design.psmpc import PSMPCDesign, design_psmpc
+from ..design.robust import design_robust
 
 
 @dataclass(frozen=True)
@@ -90,6 +92,19 @@ def _build_nominal(case):
     return design, partial(NominalMPC, design, case.simulation.constraints_from)
 
 
+def _build_robust(case):
+    c = case.controller
+    if c.input_bounds != "probabilistic":
+        raise InputError("controller.input_bounds", f"{c.input_bounds!r} is an option of psmpc-of-fixed only")
+    try:
+        design = design_robust(case.system, case.noise, list(case.constraints), c.Q, c.R, c.horizon,
+                               bound=c.disturbance_bound)
+    except InputError as err:
+        where = "controller.disturbance_bound" if err.where == "disturbance_bound" else _FIELDS.get(err.where, err.where)
+        raise InputError(where, err.what) from None
+    return design, partial(RobustMPC, design, case.simulation.constraints_from)
+
+
 METHODS: dict[str, Method] = {
     "psmpc": Method("psmpc", "Ch. 3",
                     "state feedback; additive white noise with known covariance, any support; gains optimised "
@@ -108,6 +123,11 @@ METHODS: dict[str, Method] = {
                       "state feedback; certainty-equivalent: constraints on the nominal prediction without "
                       "tightening (p ignored), softened with an exact l1 penalty; hard input constraints",
                       _build_nominal, family="nominal"),
+    "robust": Method("robust", "§4.3.4",
+                     "state feedback; bounded noise (the case's support or controller.disturbance_bound); "
+                     "constraints for every admissible disturbance sequence (p ignored), affine disturbance "
+                     "feedback (2.13), robust invariant terminal set",
+                     _build_robust, family="robust"),
     "psmpc-of": Method("psmpc-of", "Ch. 5 §5.4.1, §5.6",
                        "output feedback y = C x + v (needs system.C and [measurement_noise], V > 0); observer and "
                        "control gains optimised on-line (LMIs (5.61)-(5.69), convex-concave iterations for "

@@ -29,7 +29,7 @@ SYSTEM_KEYS = {"A", "B", "Bw", "C"}
 NOISE_KEYS = {"distribution", "cov", "bound", "df", "samples"}
 CONSTRAINT_KEYS = {"kind", "a", "b", "p", "lower", "upper", "name"}
 CONTROLLER_KEYS = {"method", "horizon", "Q", "R", "Q_L", "tightening", "epsilon", "terminal_noise_scale",
-                   "input_bounds"}
+                   "input_bounds", "disturbance_bound"}
 SIMULATION_KEYS = {"x0", "steps", "runs", "seed", "constraints_from"}
 TIGHTENINGS = ("gaussian", "cantelli", "quantile")
 
@@ -45,6 +45,7 @@ class ControllerSpec:
     terminal_noise_scale: float = 1.0
     Q_L: np.ndarray | None = None
     input_bounds: str = "probabilistic"
+    disturbance_bound: float | None = None
 
 
 @dataclass(frozen=True)
@@ -195,7 +196,9 @@ def _parse_controller(t: dict, system: LinearSystem) -> ControllerSpec:
         R=weight_matrix("controller.R", t.get("R", 1.0), system.m, definite=True),
         tightening=tight, epsilon=eps, terminal_noise_scale=scale,
         Q_L=weight_matrix("controller.Q_L", t["Q_L"], system.n, definite=True) if "Q_L" in t else None,
-        input_bounds=_input_bounds(t.get("input_bounds", "probabilistic")))
+        input_bounds=_input_bounds(t.get("input_bounds", "probabilistic")),
+        disturbance_bound=(as_scalar("controller.disturbance_bound", t["disturbance_bound"], nonnegative=True)
+                           if "disturbance_bound" in t else None))
 
 
 def _input_bounds(value) -> str:

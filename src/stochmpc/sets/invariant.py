@@ -84,3 +84,59 @@ def mrpi_outer_approximation(Phi, W: Polytope, epsilon: float = 1e-3, max_s: int
         Mi = Phi @ Mi
         Fs = Fs.minkowski_sum(W.linear_map(Mi))
     return Fs.scale(1.0 / (1.0 - alpha))
+
+
+def maximal_robust_positive_invariant(Phi, constraints: Polytope, Bw, w_bounds, epsilon: float = 1e-3,
+                                      max_iter: int = 1000) -> Polytope:
+    """A robust positively invariant set O inside ``constraints``: Phi O + Bw W subset of O.
+
+    W = {w : |w_l| <= w_bounds_l}. The maximal RPI set is in general not finitely determined, so we
+    compute the epsilon-tightened one of Kolmanovsky and Gilbert (1998):
+    O = {x : H Phi^k x <= h - S_k - eps, k = 0, 1, ...}, with S_k = sum_{j<k} h_{Bw W}(Phi'^j H').
+    For eps > 0 the rows of some k are implied with strict margin, which is where we stop; the
+    result is then exactly robust invariant, and it is eps-close to the maximal one. ``epsilon`` is
+    relative to the smallest right-hand side of the constraints.
+
+    Raises
+    ------
+    EmptyTerminalSet
+        If the worst-case disturbance exhausts a constraint (no RPI set with 0 inside).
+    """
+    Phi = as_matrix("Phi", Phi)
+    if spectral_radius(Phi) >= 1:
+        raise InputError("Phi", f"must be Schur stable (spectral radius {spectral_radius(Phi):.4g})")
+    Bw = as_matrix("Bw", Bw, Phi.shape[0], None)
+    wb = np.asarray(w_bounds, dtype=float).reshape(-1)
+    H, h = constraints.H, constraints.h
+    if np.any(h <= 0):
+        bad = [int(i) for i in np.flatnonzero(h <= 0)]
+        err = EmptyTerminalSet("terminal_set", f"constraint(s) {bad} exclude the origin")
+        err.rows = bad
+        raise err
+    eps = epsilon * float(h.min())
+    shrink = np.zeros(len(h))
+    M = np.eye(Phi.shape[0])
+    current = None
+    for _ in range(max_iter):
+        rows, rhs = H @ M, h - shrink - eps
+        if np.any(rhs <= 0):
+            bad = [int(i) for i in np.flatnonzero(rhs <= 0)]
+            err = EmptyTerminalSet("terminal_set", f"the worst-case disturbance exhausts constraint(s) {bad}: "
+                                   "no robust invariant set contains the origin")
+            err.rows = bad
+            raise err
+        # strict margin: LP tolerances cannot turn an implied row into a violated one
+        if current is not None and all(current.support(r) <= b - 1e-9 * max(1.0, abs(b)) for r, b in zip(rows, rhs)):
+            return current.remove_redundancy()
+        current = Polytope(rows, rhs) if current is None else Polytope(np.vstack([current.H, rows]),
+                                                                           np.concatenate([current.h, rhs]))
+        shrink = shrink + np.abs(rows @ Bw) @ wb
+        M = Phi @ M
+    raise InputError("terminal_set", f"not determined within {max_iter} steps")
+
+
+def is_robust_positively_invariant(Phi, P: Polytope, Bw, w_bounds, tol: float = 1e-9) -> bool:
+    """Phi P + Bw W subset of P, row by row: h_P(Phi' H_i) + h_{Bw W}(H_i) <= h_i."""
+    Phi = as_matrix("Phi", Phi)
+    wb = np.asarray(w_bounds, dtype=float).reshape(-1)
+    return all(P.support(Phi.T @ r) + np.abs(r @ Bw) @ wb <= b + tol * max(1.0, abs(b)) for r, b in zip(P.H, P.h))
