@@ -130,3 +130,15 @@ def test_invalid_toml_is_one_line(tmp_path, capsys):
     assert main(["run", str(path)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: broken.toml: not valid TOML") and err.count("\n") == 1
+
+
+def test_save_trajectories(tmp_path, capsys):
+    import numpy as np
+
+    out = tmp_path / "traj.npz"
+    assert main(["compare", "academic", "--methods", "psmpc-fixed,nominal", "--runs", "3", "--steps", "5",
+                 "--workers", "1", "--quiet", "--save-trajectories", str(out)]) == 0
+    with np.load(out) as z:
+        assert z["x_psmpc-fixed"].shape == (3, 6, 2) and z["u_nominal"].shape == (3, 5, 1)
+        assert z["violations_nominal"].shape == (3, 1, 5)
+        np.testing.assert_allclose(z["x_psmpc-fixed"][:, 0], [[-5.0, 60.0]] * 3)

@@ -29,10 +29,20 @@ def _closed_loop_times(scenario, steps: int, seed: int = 0) -> np.ndarray:
     return simulate(dataclasses.replace(scenario, steps=steps), np.random.SeedSequence(seed)).step_times
 
 
-def cvxpy_reset_problem(design, constraints_from: int = 0):
-    """The S1 problem of ``design`` in cvxpy (parameter x_t), compiled once; returns (solve(x), problem)."""
+def cvxpy_reset_problem(design, constraints_from: int = 0, rebuild: bool = False):
+    """The S1 problem of ``design`` in cvxpy; returns (solve(x), problem).
+
+    Compiled once with the parameter x_t (DPP), or, with ``rebuild``, written anew with x_t as a
+    constant at every call (what most users write first).
+    """
     import cvxpy as cp
 
+    if rebuild:
+        def solve_rebuilt(state):
+            fresh, _ = cvxpy_reset_problem(design, constraints_from)
+            return fresh(state)
+
+        return solve_rebuilt, None
     d = design
     x0 = cp.Parameter(d.n)
     u = cp.Variable((d.N, d.m))
@@ -76,9 +86,9 @@ def _replay(scenario, steps: int, seed: int = 0):
     return ctrl, visited
 
 
-def _reference_times(design, scenario, steps: int) -> np.ndarray:
-    """The same step written in cvxpy (compiled once): S1 as a cvxpy QP, S2 (if needed) via ``Problem.solve``."""
-    solve_s1, _ = cvxpy_reset_problem(design)
+def _reference_times(design, scenario, steps: int, rebuild: bool = False) -> np.ndarray:
+    """The same step written in cvxpy: S1 as a cvxpy QP, S2 (if needed) via ``Problem.solve``."""
+    solve_s1, _ = cvxpy_reset_problem(design, rebuild=rebuild)
     ctrl, visited = _replay(scenario, steps)
     solve_s1(visited[0][0])
     sdp = getattr(ctrl, "_sdp", None)
@@ -124,7 +134,9 @@ def run_bench(json_path=None, quick: bool = False) -> dict:
         ours = np.concatenate([_closed_loop_times(scenario, steps, seed) for seed in range(reps)])
         ref = np.concatenate([_reference_times(design, scenario, steps) for _ in range(1 if quick else 3)])
         floor = np.concatenate([_solver_floor(scenario, steps) for _ in range(reps)])
+        rebuilt = _reference_times(design, scenario, min(steps, 10), rebuild=True) if method == "psmpc-fixed" else None
         entry = {"method": method, "case": case_name, "ours": _stats(ours), "cvxpy_compiled_once": _stats(ref),
+                 "cvxpy_rebuilt_each_step": None if rebuilt is None else _stats(rebuilt),
                  "solver_floor_daqp_s1": _stats(floor),
                  "speedup_vs_cvxpy": float(np.median(ref) / np.median(ours)),
                  "ratio_to_floor": float(np.median(ours) / np.median(floor)),
@@ -133,12 +145,15 @@ def run_bench(json_path=None, quick: bool = False) -> dict:
         print(f"{method:12s} {case_name:18s} ours {entry['ours']['median_ms']:8.3f} ms (p95 "
               f"{entry['ours']['p95_ms']:7.3f}) | cvxpy compiled once {entry['cvxpy_compiled_once']['median_ms']:8.3f} ms"
               f" -> {entry['speedup_vs_cvxpy']:5.1f}x | DAQP floor {entry['solver_floor_daqp_s1']['median_ms']:.3f} ms"
+              + (f" | rebuilt each step {entry['cvxpy_rebuilt_each_step']['median_ms']:.1f} ms"
+                 if entry["cvxpy_rebuilt_each_step"] else "")
               + (f" | thesis {entry['thesis_s'] * 1e3:.0f} ms" if entry["thesis_s"] else ""))
     for method, case_name, steps, reps in (("psmpc-of-fixed", "of-double-integrator", 25, 25),
                                            ("psmpc-of", "of-double-integrator", 25, 2)):
         _, scenario = scenario_for(builtin_case(case_name), method)
         ours = np.concatenate([_closed_loop_times(scenario, steps, seed) for seed in range(2 if quick else reps)])
         entry = {"method": method, "case": case_name, "ours": _stats(ours), "cvxpy_compiled_once": None,
+                 "cvxpy_rebuilt_each_step": None,
                  "solver_floor_daqp_s1": None, "speedup_vs_cvxpy": None, "ratio_to_floor": None, "thesis_s": None}
         entries.append(entry)
         print(f"{method:14s} {case_name:20s} ours {entry['ours']['median_ms']:8.3f} ms (p95 {entry['ours']['p95_ms']:7.3f})")

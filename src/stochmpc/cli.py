@@ -41,6 +41,8 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--seed", type=int)
         q.add_argument("--json", metavar="PATH", help="write the result document")
         q.add_argument("--plot", metavar="PATH", help="write a PNG of the runs")
+        q.add_argument("--save-trajectories", metavar="PATH", dest="save_trajectories",
+                       help="write every run's states and inputs as a compressed .npz")
         q.add_argument("--workers", type=int, help="local worker processes (default: number of cores)")
         q.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (tcp://host:8786)")
         q.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -99,7 +101,7 @@ def _run_like(args, methods: list[str]) -> None:
     executor = _executor(args.scheduler)
     if args.workers is not None and args.workers < 1:
         raise InputError("--workers", f"must be >= 1, got {args.workers}")
-    keep = 100 if args.plot else 0
+    keep = 10**9 if args.save_trajectories else (100 if args.plot else 0)
     runs = []
     try:
         for m in methods:
@@ -112,6 +114,8 @@ def _run_like(args, methods: list[str]) -> None:
     if args.json:
         doc = runs[0].document if args.command == "run" else {"case": case.name, "results": [r.document for r in runs]}
         _write(args.json, json.dumps(doc, indent=2))
+    if args.save_trajectories:
+        _save_trajectories(args.save_trajectories, runs)
     if args.plot:
         from .report import plot_runs
 
@@ -119,6 +123,23 @@ def _run_like(args, methods: list[str]) -> None:
         for r in runs:
             target = path if len(runs) == 1 else path.with_name(f"{path.stem}-{r.method}{path.suffix}")
             plot_runs(r, target)
+
+
+def _save_trajectories(path, runs) -> None:
+    """x_<method>: (runs, steps + 1, n), u_<method>: (runs, steps, m), violations_<method>: (runs, constraints, steps)."""
+    import numpy as np
+
+    arrays = {}
+    for r in runs:
+        recs = r.result.records
+        arrays[f"x_{r.method}"] = np.array([rec.x for rec in recs])
+        arrays[f"u_{r.method}"] = np.array([rec.u for rec in recs])
+        arrays[f"violations_{r.method}"] = np.array([rec.violations for rec in recs])
+    try:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(path, **arrays)
+    except OSError as err:
+        raise InputError("--save-trajectories", f"cannot write {path} ({err.strerror})") from None
 
 
 def _write(path, text) -> None:
