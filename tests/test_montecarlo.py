@@ -94,7 +94,7 @@ def test_optimised_gains_closed_loop_respects_p():
 @pytest.mark.slow
 def test_dask_cluster_gives_the_local_document():
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
         with distributed.Client(cluster) as client:
             remote = run_case(builtin_case("academic"), runs=16, executor=client).document
     local = run_case(builtin_case("academic"), runs=16, workers=1).document
