@@ -11,10 +11,12 @@ from ..control.nominal import NominalMPC
 from ..control.output_feedback import OptimisedOutputFeedbackPSMPC, OutputFeedbackPSMPC
 from ..control.psmpc import FixedGainPSMPC, OptimisedGainPSMPC
 from ..control.robust import RobustMPC
+from ..control.scenario import ScenarioMPC
 from ..design.nominal import design_nominal
 from ..design.output_feedback import design_psmpc_of, design_psmpc_of_lmi
 from ..design.psmpc import PSMPCDesign, design_psmpc
 from ..design.robust import design_robust
+from ..design.scenario import design_scenario
 
 
 @dataclass(frozen=True)
@@ -105,6 +107,20 @@ def _build_robust(case):
     return design, partial(RobustMPC, design, case.simulation.constraints_from)
 
 
+def _build_scenario(case):
+    c = case.controller
+    if c.input_bounds != "probabilistic":
+        raise InputError("controller.input_bounds", f"{c.input_bounds!r} is an option of psmpc-of-fixed only")
+    try:
+        design = design_scenario(case.system, case.noise, list(case.constraints), c.Q, c.R, c.horizon,
+                                 confidence=c.scenario_confidence, removed=c.removed_samples)
+    except InputError as err:
+        where = {"scenario_confidence": "controller.scenario_confidence",
+                 "removed_samples": "controller.removed_samples"}.get(err.where, _FIELDS.get(err.where, err.where))
+        raise InputError(where, err.what) from None
+    return design, partial(ScenarioMPC, design, case.simulation.constraints_from)
+
+
 METHODS: dict[str, Method] = {
     "psmpc": Method("psmpc", "Ch. 3",
                     "state feedback; additive white noise with known covariance, any support; gains optimised "
@@ -128,6 +144,11 @@ METHODS: dict[str, Method] = {
                      "constraints for every admissible disturbance sequence (p ignored), affine disturbance "
                      "feedback (2.13), robust invariant terminal set",
                      _build_robust, family="robust"),
+    "ssmpc": Method("ssmpc", "§4.1.3",
+                    "state feedback; any noise that can be sampled; scenario MPC with disturbance feedback (4.8), "
+                    "sampled cost (4.9), scenario constraints (4.10), N_s from the Campi-Garatti bound with "
+                    "removed_samples removed greedily (confidence scenario_confidence)",
+                    _build_scenario, family="scenario"),
     "psmpc-of": Method("psmpc-of", "Ch. 5 §5.4.1, §5.6",
                        "output feedback y = C x + v (needs system.C and [measurement_noise], V > 0); observer and "
                        "control gains optimised on-line (LMIs (5.61)-(5.69), convex-concave iterations for "

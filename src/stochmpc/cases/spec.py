@@ -29,7 +29,7 @@ SYSTEM_KEYS = {"A", "B", "Bw", "C"}
 NOISE_KEYS = {"distribution", "cov", "bound", "df", "samples"}
 CONSTRAINT_KEYS = {"kind", "a", "b", "p", "lower", "upper", "name"}
 CONTROLLER_KEYS = {"method", "horizon", "Q", "R", "Q_L", "tightening", "epsilon", "terminal_noise_scale",
-                   "input_bounds", "disturbance_bound"}
+                   "input_bounds", "disturbance_bound", "scenario_confidence", "removed_samples"}
 SIMULATION_KEYS = {"x0", "steps", "runs", "seed", "constraints_from"}
 TIGHTENINGS = ("gaussian", "cantelli", "quantile")
 
@@ -46,6 +46,8 @@ class ControllerSpec:
     Q_L: np.ndarray | None = None
     input_bounds: str = "probabilistic"
     disturbance_bound: float | None = None
+    scenario_confidence: float = 1e-6
+    removed_samples: int = 0
 
 
 @dataclass(frozen=True)
@@ -198,7 +200,10 @@ def _parse_controller(t: dict, system: LinearSystem) -> ControllerSpec:
         Q_L=weight_matrix("controller.Q_L", t["Q_L"], system.n, definite=True) if "Q_L" in t else None,
         input_bounds=_input_bounds(t.get("input_bounds", "probabilistic")),
         disturbance_bound=(as_scalar("controller.disturbance_bound", t["disturbance_bound"], nonnegative=True)
-                           if "disturbance_bound" in t else None))
+                           if "disturbance_bound" in t else None),
+        scenario_confidence=as_scalar("controller.scenario_confidence", t.get("scenario_confidence", 1e-6),
+                                      positive=True),
+        removed_samples=as_int("controller.removed_samples", t.get("removed_samples", 0), minimum=0))
 
 
 def _input_bounds(value) -> str:

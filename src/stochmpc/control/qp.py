@@ -79,6 +79,7 @@ class ParametricQP:
         self._lower = np.full(G.shape[0], -INF)
         self._ready = False
         self.last_exitflag = None
+        self.last_duals = None
 
     def solve(self, f: np.ndarray, b: np.ndarray):
         """Return (v, value of 0.5 v'Hv + f'v, status) with status in {"optimal", "infeasible", "failed"}."""
@@ -95,8 +96,9 @@ class ParametricQP:
             self._ready = True
         else:
             self._model.update(f=f, bupper=b)
-        v, fval, flag, _ = self._model.solve()
+        v, fval, flag, info = self._model.solve()
         self.last_exitflag = int(flag)
+        self.last_duals = info.get("lam") if isinstance(info, dict) else None
         if flag in EXIT_OPTIMAL:
             v = np.asarray(v, dtype=float)
             # never trust a solution that does not satisfy the problem's own constraints

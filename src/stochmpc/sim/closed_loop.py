@@ -81,6 +81,9 @@ def simulate(scenario: Scenario, seed: np.random.SeedSequence, keep_trajectory: 
     sc = scenario
     w, v, rng = noise_sequences(sc, seed)
     ctrl = sc.controller_factory()
+    if hasattr(ctrl, "seed"):
+        # randomised controllers (scenario MPC) draw from their own child of the run's seed
+        ctrl.seed(np.random.SeedSequence(seed.entropy, spawn_key=tuple(seed.spawn_key) + (1,)))
     ctrl.reset()
     output_feedback = getattr(ctrl, "measures", "state") == "output"
     if output_feedback and (v is None or sc.system.C is None):
