@@ -19,7 +19,7 @@ from .cases import builtin_case
 from .cases.runner import scenario_for
 from .sim.closed_loop import noise_sequence, simulate
 
-THESIS_S = {("psmpc-fixed", "academic"): 0.076}
+THESIS_S = {("psmpc-fixed", "academic"): 0.076, ("ssmpc", "academic"): 1.8}   # Table 4.1
 
 
 def _closed_loop_times(scenario, steps: int, seed: int = 0) -> np.ndarray:
@@ -148,15 +148,18 @@ def run_bench(json_path=None, quick: bool = False) -> dict:
               + (f" | rebuilt each step {entry['cvxpy_rebuilt_each_step']['median_ms']:.1f} ms"
                  if entry["cvxpy_rebuilt_each_step"] else "")
               + (f" | thesis {entry['thesis_s'] * 1e3:.0f} ms" if entry["thesis_s"] else ""))
-    for method, case_name, steps, reps in (("psmpc-of-fixed", "of-double-integrator", 25, 25),
+    for method, case_name, steps, reps in (("nominal", "academic", 20, 25), ("robust", "academic", 20, 25),
+                                           ("ssmpc", "academic", 20, 10),
+                                           ("psmpc-of-fixed", "of-double-integrator", 25, 25),
                                            ("psmpc-of", "of-double-integrator", 25, 2)):
         _, scenario = scenario_for(builtin_case(case_name), method)
         ours = np.concatenate([_closed_loop_times(scenario, steps, seed) for seed in range(2 if quick else reps)])
         entry = {"method": method, "case": case_name, "ours": _stats(ours), "cvxpy_compiled_once": None,
-                 "cvxpy_rebuilt_each_step": None,
-                 "solver_floor_daqp_s1": None, "speedup_vs_cvxpy": None, "ratio_to_floor": None, "thesis_s": None}
+                 "cvxpy_rebuilt_each_step": None, "solver_floor_daqp_s1": None, "speedup_vs_cvxpy": None,
+                 "ratio_to_floor": None, "thesis_s": THESIS_S.get((method, case_name))}
         entries.append(entry)
-        print(f"{method:14s} {case_name:20s} ours {entry['ours']['median_ms']:8.3f} ms (p95 {entry['ours']['p95_ms']:7.3f})")
+        print(f"{method:14s} {case_name:20s} ours {entry['ours']['median_ms']:8.3f} ms (p95 {entry['ours']['p95_ms']:7.3f})"
+              + (f" | thesis {entry['thesis_s'] * 1e3:.0f} ms" if entry["thesis_s"] else ""))
     doc = {"machine": platform.machine(), "python": platform.python_version(), "entries": entries}
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
