@@ -142,3 +142,11 @@ def test_save_trajectories(tmp_path, capsys):
         assert z["x_psmpc-fixed"].shape == (3, 6, 2) and z["u_nominal"].shape == (3, 5, 1)
         assert z["violations_nominal"].shape == (3, 1, 5)
         np.testing.assert_allclose(z["x_psmpc-fixed"][:, 0], [[-5.0, 60.0]] * 3)
+
+
+def test_reproduce_academic_fig41_rows(tmp_path, capsys):
+    assert main(["reproduce", "fig-4.1", "--quick", "--out", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "results.json").read_text())["experiments"][0]["rows"]
+    gains = [r["ours"] for r in rows if r["quantity"].startswith("LQ gain")]
+    assert gains == pytest.approx([1.041, 1.047], abs=5e-4)                  # the thesis' LQ gain
+    assert [r["ours"] for r in rows if r["quantity"].startswith("fraction")] == [1.0]
