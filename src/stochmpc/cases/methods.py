@@ -30,6 +30,8 @@ class Method:
 
 # map design-level argument names to case-file fields
 _FIELDS = {"Q_L": "controller.Q_L", "system.C": "system.C", "input_bounds": "controller.input_bounds",
+           "disturbance_bound": "controller.disturbance_bound", "scenario_confidence": "controller.scenario_confidence",
+           "removed_samples": "controller.removed_samples",
            "B": "system.B", "Q": "controller.Q", "R": "controller.R", "N": "controller.horizon",
            "tightening": "controller.tightening", "epsilon": "controller.epsilon",
            "terminal_noise_scale": "controller.terminal_noise_scale", "K": "controller",
@@ -83,42 +85,32 @@ def _build_of_optimised(case):
     return design, partial(OptimisedOutputFeedbackPSMPC, design, case.simulation.x0, case.simulation.constraints_from)
 
 
-def _build_nominal(case):
-    c = case.controller
-    if c.input_bounds != "probabilistic":
-        raise InputError("controller.input_bounds", f"{c.input_bounds!r} is an option of psmpc-of-fixed only")
+def _baseline(case, make_design, controller):
+    """Build a Chapter 4 method: input constraints are theirs to handle, errors name case-file fields."""
+    if case.controller.input_bounds != "probabilistic":
+        raise InputError("controller.input_bounds",
+                         f"{case.controller.input_bounds!r} is an option of psmpc-of-fixed only")
     try:
-        design = design_nominal(case.system, list(case.constraints), c.Q, c.R, c.horizon)
+        design = make_design(case.controller)
     except InputError as err:
         raise InputError(_FIELDS.get(err.where, err.where), err.what) from None
-    return design, partial(NominalMPC, design, case.simulation.constraints_from)
+    return design, partial(controller, design, case.simulation.constraints_from)
+
+
+def _build_nominal(case):
+    return _baseline(case, lambda c: design_nominal(case.system, list(case.constraints), c.Q, c.R, c.horizon),
+                     NominalMPC)
 
 
 def _build_robust(case):
-    c = case.controller
-    if c.input_bounds != "probabilistic":
-        raise InputError("controller.input_bounds", f"{c.input_bounds!r} is an option of psmpc-of-fixed only")
-    try:
-        design = design_robust(case.system, case.noise, list(case.constraints), c.Q, c.R, c.horizon,
-                               bound=c.disturbance_bound)
-    except InputError as err:
-        where = "controller.disturbance_bound" if err.where == "disturbance_bound" else _FIELDS.get(err.where, err.where)
-        raise InputError(where, err.what) from None
-    return design, partial(RobustMPC, design, case.simulation.constraints_from)
+    return _baseline(case, lambda c: design_robust(case.system, case.noise, list(case.constraints), c.Q, c.R,
+                                                   c.horizon, bound=c.disturbance_bound), RobustMPC)
 
 
 def _build_scenario(case):
-    c = case.controller
-    if c.input_bounds != "probabilistic":
-        raise InputError("controller.input_bounds", f"{c.input_bounds!r} is an option of psmpc-of-fixed only")
-    try:
-        design = design_scenario(case.system, case.noise, list(case.constraints), c.Q, c.R, c.horizon,
-                                 confidence=c.scenario_confidence, removed=c.removed_samples)
-    except InputError as err:
-        where = {"scenario_confidence": "controller.scenario_confidence",
-                 "removed_samples": "controller.removed_samples"}.get(err.where, _FIELDS.get(err.where, err.where))
-        raise InputError(where, err.what) from None
-    return design, partial(ScenarioMPC, design, case.simulation.constraints_from)
+    return _baseline(case, lambda c: design_scenario(case.system, case.noise, list(case.constraints), c.Q, c.R,
+                                                     c.horizon, confidence=c.scenario_confidence,
+                                                     removed=c.removed_samples), ScenarioMPC)
 
 
 METHODS: dict[str, Method] = {

@@ -22,6 +22,22 @@ class PersistentDesign:
     FORMAT = ""
     SCALAR_FIELDS: tuple = ()
     JSON_FIELDS: tuple = ()
+    ROW_FIELDS: dict = {"state_rows": "n", "input_rows": "m"}   # 2-D row tables and their width
+
+    @property
+    def n(self) -> int:
+        """State dimension."""
+        return self.A.shape[0]
+
+    @property
+    def m(self) -> int:
+        """Input dimension."""
+        return self.B.shape[1]
+
+    @property
+    def nw(self) -> int:
+        """Noise dimension."""
+        return self.Bw.shape[1]
 
     def __post_init__(self):
         for f in fields(self):
@@ -37,7 +53,10 @@ class PersistentDesign:
 
     @classmethod
     def _fix_shapes(cls, kwargs: dict) -> None:
-        """Restore shapes that JSON loses (empty 2-D arrays)."""
+        """Restore shapes that JSON loses (empty 2-D row tables)."""
+        width = {"n": len(kwargs["A"]), "m": np.shape(kwargs["B"])[1]}
+        for name, dim in cls.ROW_FIELDS.items():
+            kwargs[name] = kwargs[name].reshape(-1, width[dim])
 
     @classmethod
     def from_dict(cls, data: dict):

@@ -41,20 +41,6 @@ class NominalDesign(PersistentDesign):
     FORMAT = "stochmpc.NominalDesign/1"
     SCALAR_FIELDS = ("N", "penalty")
 
-    @property
-    def n(self) -> int:
-        return self.A.shape[0]
-
-    @property
-    def m(self) -> int:
-        return self.B.shape[1]
-
-    @classmethod
-    def _fix_shapes(cls, kwargs: dict) -> None:
-        n, m = len(kwargs["A"]), np.shape(kwargs["B"])[1]
-        kwargs["state_rows"] = kwargs["state_rows"].reshape(-1, n)
-        kwargs["input_rows"] = kwargs["input_rows"].reshape(-1, m)
-
     def summary(self) -> str:
         return (f"nominal MPC design (§4.3.3), N = {self.N}: {len(self.state_bounds)} softened state rows "
                 f"(l1 penalty {self.penalty:g}), {len(self.input_bounds)} hard input rows")

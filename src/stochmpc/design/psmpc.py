@@ -115,16 +115,9 @@ class PSMPCDesign(PersistentDesign):
     SCALAR_FIELDS = ("variant", "tightening", "noise", "measurement_noise", "N", "epsilon", "terminal_noise_scale",
                      "input_mode")
     JSON_FIELDS = ("noise", "measurement_noise")
+    ROW_FIELDS = {"state_rows": "n", "input_rows": "m", "terminal_H": "n"}
 
     # ------------------------------------------------------------------ derived
-    @property
-    def n(self) -> int:
-        return self.A.shape[0]
-
-    @property
-    def m(self) -> int:
-        return self.B.shape[1]
-
     @property
     def Phi(self) -> np.ndarray:
         """A + B K_bar."""
@@ -171,9 +164,7 @@ class PSMPCDesign(PersistentDesign):
     @classmethod
     def _fix_shapes(cls, kwargs: dict) -> None:
         """Empty tables keep their 2-D shape through JSON."""
-        n, m = len(kwargs["A"]), np.shape(kwargs["B"])[1]
-        for name, cols in (("state_rows", n), ("input_rows", m), ("terminal_H", n)):
-            kwargs[name] = kwargs[name].reshape(-1, cols)
+        super()._fix_shapes(kwargs)
         for name in ("state_rhs", "input_rhs"):
             optimised = kwargs["variant"] in ("optimised", "of-optimised")
             kwargs[name] = kwargs[name].reshape(kwargs["N"] if optimised else len(kwargs["jv"]), -1)

@@ -42,24 +42,7 @@ class RobustDesign(PersistentDesign):
 
     FORMAT = "stochmpc.RobustDesign/1"
     SCALAR_FIELDS = ("N",)
-
-    @property
-    def n(self) -> int:
-        return self.A.shape[0]
-
-    @property
-    def m(self) -> int:
-        return self.B.shape[1]
-
-    @property
-    def nw(self) -> int:
-        return self.Bw.shape[1]
-
-    @classmethod
-    def _fix_shapes(cls, kwargs: dict) -> None:
-        n, m = len(kwargs["A"]), np.shape(kwargs["B"])[1]
-        for name, cols in (("state_rows", n), ("input_rows", m), ("terminal_H", n)):
-            kwargs[name] = kwargs[name].reshape(-1, cols)
+    ROW_FIELDS = {"state_rows": "n", "input_rows": "m", "terminal_H": "n"}
 
     def summary(self) -> str:
         return (f"robust MPC design (§4.3.4, affine disturbance feedback), N = {self.N}, |w| <= "

@@ -45,24 +45,6 @@ class ScenarioDesign(PersistentDesign):
     SCALAR_FIELDS = ("N", "n_samples", "n_removed", "support_rank", "confidence", "p", "noise")
     JSON_FIELDS = ("noise",)
 
-    @property
-    def n(self) -> int:
-        return self.A.shape[0]
-
-    @property
-    def m(self) -> int:
-        return self.B.shape[1]
-
-    @property
-    def nw(self) -> int:
-        return self.Bw.shape[1]
-
-    @classmethod
-    def _fix_shapes(cls, kwargs: dict) -> None:
-        n, m = len(kwargs["A"]), np.shape(kwargs["B"])[1]
-        kwargs["state_rows"] = kwargs["state_rows"].reshape(-1, n)
-        kwargs["input_rows"] = kwargs["input_rows"].reshape(-1, m)
-
     def summary(self) -> str:
         return (f"scenario MPC design (§4.1.3), N = {self.N}: N_s = {self.n_samples} scenarios, N_r = {self.n_removed} "
                 f"removed (support rank {self.support_rank}, p = {self.p:g}, beta = {self.confidence:g})")
