@@ -54,3 +54,12 @@ class Controller(Protocol):
 
 class InfeasibleStart(ValueError):
     """The method's problem has no solution at the initial state (time 0)."""
+
+
+def accept_design(design, kind: type, hint: str):
+    """The boundary check every controller makes: ``design`` must be a ``kind`` (else ``ValueError`` naming it)."""
+    from .._checks import InputError
+
+    if not isinstance(design, kind):
+        raise InputError("design", f"must be a {kind.__name__} (see {hint})")
+    return design

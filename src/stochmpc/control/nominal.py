@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._checks import InputError, as_int, as_vector
+from .._checks import as_int, as_vector
 from ..design.nominal import NominalDesign
-from .base import InfeasibleStart, StepInfo
+from .base import InfeasibleStart, StepInfo, accept_design
 from .qp import INF, ParametricQP, condensed_cost, prediction_matrices
 
 SOFT_TOL = 1e-7
@@ -30,9 +30,7 @@ class NominalMPC:
     measures = "state"
 
     def __init__(self, design: NominalDesign, constraints_from: int = 0):
-        if not isinstance(design, NominalDesign):
-            raise InputError("design", "must be a NominalDesign (see stochmpc.design.nominal.design_nominal)")
-        self.design = design
+        self.design = accept_design(design, NominalDesign, "stochmpc.design.nominal.design_nominal")
         self.constraints_from = as_int("constraints_from", constraints_from, minimum=0)
         d = design
         pred = prediction_matrices(d.A, d.B, d.K, d.N)

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._checks import InputError, as_int, as_vector
+from .._checks import as_int, as_vector
 from ..design.robust import RobustDesign
-from .base import InfeasibleStart, StepInfo
+from .base import InfeasibleStart, StepInfo, accept_design
 from .qp import INF, ParametricQP, condensed_cost, prediction_matrices
 
 REGULARISATION = 1e-6
@@ -34,9 +34,7 @@ class RobustMPC:
     measures = "state"
 
     def __init__(self, design: RobustDesign, constraints_from: int = 0):
-        if not isinstance(design, RobustDesign):
-            raise InputError("design", "must be a RobustDesign (see stochmpc.design.robust.design_robust)")
-        self.design = design
+        self.design = accept_design(design, RobustDesign, "stochmpc.design.robust.design_robust")
         self.constraints_from = as_int("constraints_from", constraints_from, minimum=0)
         self._build()
         self.reset()

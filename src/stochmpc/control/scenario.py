@@ -15,10 +15,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._checks import InputError, as_int, as_vector
+from .._checks import as_int, as_vector
 from ..design.scenario import ScenarioDesign
 from ..noise import make_noise
-from .base import InfeasibleStart, StepInfo
+from .base import InfeasibleStart, StepInfo, accept_design
 from .qp import INF, ParametricQP, prediction_matrices
 
 REGULARISATION = 1e-8
@@ -34,9 +34,7 @@ class ScenarioMPC:
     measures = "state"
 
     def __init__(self, design: ScenarioDesign, constraints_from: int = 0):
-        if not isinstance(design, ScenarioDesign):
-            raise InputError("design", "must be a ScenarioDesign (see stochmpc.design.scenario.design_scenario)")
-        self.design = design
+        self.design = accept_design(design, ScenarioDesign, "stochmpc.design.scenario.design_scenario")
         self.constraints_from = as_int("constraints_from", constraints_from, minimum=0)
         self._noise = make_noise(**design.noise)
         self._seed = np.random.SeedSequence(0)
