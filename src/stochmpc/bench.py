@@ -3,7 +3,8 @@
 The reference is the same step written in cvxpy with parameters (compiled once, DPP): the
 reset QP S1 (OSQP if installed, else Clarabel) and, at the steps where our controller needed
 it, S2 (the same QP for ``psmpc-fixed``; the SDP through ``Problem.solve`` for ``psmpc``). The
-floor is one DAQP call on prebuilt data. Timing is measured here, never in a pass/fail test.
+floor is one bare DAQP update + solve on prebuilt data, timed right after each of our steps.
+Timing is measured here, never in a pass/fail test.
 """
 
 from __future__ import annotations
@@ -110,21 +111,44 @@ def _reference_times(design, scenario, steps: int, rebuild: bool = False) -> np.
     return np.array(out)
 
 
-def _solver_floor(scenario, steps: int) -> np.ndarray:
-    """One DAQP call on prebuilt data per step (the S1 QP): what no implementation can beat."""
-    ctrl, visited = _replay(scenario, steps)
-    out = []
-    for x, _ in visited:
-        f, b = ctrl._F @ x, ctrl._rhs(x, 0, 10**9)
-        t0 = time.perf_counter()
-        ctrl._qp.solve(f, b)
-        out.append(time.perf_counter() - t0)
-    return np.array(out)
+def _latency_with_floor(scenario, steps: int, seed: int, regions: bool = True):
+    """Per-step times (s) of our step and, on the same states, of the bare solver.
+
+    The floor is one DAQP ``update`` + ``solve`` of the S1 QP on prebuilt data, through DAQP's own
+    Python interface, with no check, no bookkeeping and no plan: the cost of a step that calls the
+    solver once. It runs on a second controller's workspace (ours keeps its warm start) right after
+    each of our steps, so both see the same machine state. ``regions=False`` switches off the
+    critical-region answers of ``psmpc-fixed``, so every QP goes to DAQP.
+    """
+    ctrl = scenario.controller_factory()
+    if not regions and hasattr(ctrl, "_use_regions"):
+        ctrl.explicit_regions = ctrl._use_regions = False
+    probe = scenario.controller_factory()
+    w = noise_sequence(scenario.noise, np.random.SeedSequence(seed), steps)
+    x, ours, floor = scenario.x0.copy(), [], []
+    clock = time.perf_counter
+    ctrl.reset()
+    for t in range(steps):
+        t0 = clock()
+        u = ctrl.step(x)
+        ours.append(clock() - t0)
+        f, b = probe._F @ x, probe._rhs(x, 0, 10**9)
+        if not probe._qp._ready:
+            probe._qp.solve(f, b)                      # DAQP's setup, once
+        if probe._qp._ready:
+            model = probe._qp._model
+            t0 = clock()
+            model.update(f=f, bupper=b)
+            model.solve()
+            floor.append(clock() - t0)
+        x = scenario.system.step(x, u, w[t])
+    return np.array(ours), np.array(floor)
 
 
-def _solves_per_step(scenario, steps: int, runs: int = 5) -> float:
-    """QP solves per on-line step (S1 always; S2 when S1 does not beat the shifted plan)."""
-    total = 0
+def _solves_per_step(scenario, steps: int, runs: int = 5) -> dict:
+    """QP solutions per on-line step (S1 always; S2 when S1 does not beat the shifted plan), and how
+    many of them DAQP computed (the rest came from a critical region)."""
+    solver = hits = 0
     for seed in range(runs):
         ctrl = scenario.controller_factory()
         x = scenario.x0.copy()
@@ -132,8 +156,9 @@ def _solves_per_step(scenario, steps: int, runs: int = 5) -> float:
         ctrl.reset()
         for t in range(steps):
             x = scenario.system.step(x, ctrl.step(x), w[t])
-        total += sum(getattr(ctrl, name).calls for name in ("_qp", "_qp_predict") if hasattr(ctrl, name))
-    return total / (runs * steps)
+        solver += sum(getattr(ctrl, name).calls for name in ("_qp", "_qp_predict") if hasattr(ctrl, name))
+        hits += getattr(ctrl, "region_hits", 0)
+    return {"qp_solves_per_step": (solver + hits) / (runs * steps), "solver_calls_per_step": solver / (runs * steps)}
 
 
 def dompc_nominal(case):
@@ -274,22 +299,30 @@ def run_bench(json_path=None, quick: bool = False, parts=("latency", "peers", "m
         case = builtin_case(case_name)
         design, scenario = scenario_for(case, method)
         reps = 5 if quick else 25
-        ours = np.concatenate([_closed_loop_times(scenario, steps, seed) for seed in range(reps)])
+        pairs = [_latency_with_floor(scenario, steps, seed) for seed in range(reps)]
+        ours, floor = np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
         ref = np.concatenate([_reference_times(design, scenario, steps) for _ in range(1 if quick else 3)])
-        floor = np.concatenate([_solver_floor(scenario, steps) for _ in range(reps)])
         rebuilt = _reference_times(design, scenario, min(steps, 10), rebuild=True) if method == "psmpc-fixed" else None
         entry = {"method": method, "case": case_name, "ours": _stats(ours), "cvxpy_compiled_once": _stats(ref),
                  "cvxpy_rebuilt_each_step": None if rebuilt is None else _stats(rebuilt),
                  "solver_floor_daqp_s1": _stats(floor),
                  "speedup_vs_cvxpy": float(np.median(ref) / np.median(ours)),
                  "ratio_to_floor": float(np.median(ours) / np.median(floor)),
-                 "qp_solves_per_step": _solves_per_step(scenario, steps),
+                 **_solves_per_step(scenario, steps),
                  "thesis_s": _thesis_seconds(method, case_name)}
+        if method == "psmpc-fixed":
+            pairs = [_latency_with_floor(scenario, steps, seed, regions=False) for seed in range(reps)]
+            plain, plain_floor = np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
+            entry["ours_without_regions"] = _stats(plain)
+            entry["ratio_to_floor_without_regions"] = float(np.median(plain) / np.median(plain_floor))
         entries.append(entry)
-        print(f"{method:12s} {case_name:18s} ours {entry['ours']['median_ms']:8.3f} ms (p95 "
-              f"{entry['ours']['p95_ms']:7.3f}) | cvxpy compiled once {entry['cvxpy_compiled_once']['median_ms']:8.3f} ms"
-              f" -> {entry['speedup_vs_cvxpy']:5.1f}x | DAQP floor {entry['solver_floor_daqp_s1']['median_ms']:.3f} ms"
-              f" ({entry['ratio_to_floor']:.1f}x; {entry['qp_solves_per_step']:.2f} QP solves per step)"
+        print(f"{method:12s} {case_name:18s} ours {entry['ours']['median_ms']:8.4f} ms (p95 "
+              f"{entry['ours']['p95_ms']:7.4f}) | cvxpy compiled once {entry['cvxpy_compiled_once']['median_ms']:8.3f} ms"
+              f" -> {entry['speedup_vs_cvxpy']:5.1f}x | DAQP floor {entry['solver_floor_daqp_s1']['median_ms']:.4f} ms"
+              f" ({entry['ratio_to_floor']:.1f}x; {entry['qp_solves_per_step']:.2f} QP solutions, "
+              f"{entry['solver_calls_per_step']:.2f} solver calls per step)"
+              + (f" | without regions {entry['ours_without_regions']['median_ms']:.4f} ms "
+                 f"({entry['ratio_to_floor_without_regions']:.1f}x)" if "ours_without_regions" in entry else "")
               + (f" | rebuilt each step {entry['cvxpy_rebuilt_each_step']['median_ms']:.1f} ms"
                  if entry["cvxpy_rebuilt_each_step"] else "")
               + (f" | thesis {entry['thesis_s'] * 1e3:.0f} ms" if entry["thesis_s"] else ""))

@@ -1,5 +1,7 @@
 """How the on-line step grows with the horizon N and the state dimension n (``stochmpc bench``, the report).
 
+``psmpc-fixed`` is measured with every QP on DAQP (the condensed formulation's cost) and, as
+``psmpc-fixed-regions``, as it runs by default, answering from critical regions where it can.
 Plants are random but reproducible: A = rho Q' D Q scaled to spectral radius 1.02 (mildly
 unstable), B with m = max(1, n // 4) random columns, B_w = I, Gaussian noise W = 0.01 I, box
 chance constraints |x_i| <= 5 (p = 0.2) and |u_j| <= 2 (p = 0.1), x0 drawn inside the box. Each
@@ -24,12 +26,16 @@ from .model import LinearSystem
 from .noise import make_noise
 from .sim.closed_loop import Scenario, simulate
 
-FULL = {"N": {"psmpc-fixed": [5, 10, 20, 50, 100, 200], "psmpc-fixed-sparse": [5, 10, 20, 50, 100, 200],
-              "psmpc": [5, 10, 20, 40], "ssmpc": [5, 10, 15]},
-        "n": {"psmpc-fixed": [2, 5, 10, 20, 50, 100], "psmpc-fixed-sparse": [2, 5, 10, 20, 50, 100],
-              "psmpc": [2, 4, 8], "ssmpc": [2, 4, 8]}}
-QUICK = {"N": {"psmpc-fixed": [5, 20, 50], "psmpc-fixed-sparse": [5, 20, 50], "psmpc": [5, 10], "ssmpc": [5, 10]},
-         "n": {"psmpc-fixed": [2, 10, 20], "psmpc-fixed-sparse": [2, 10, 20], "psmpc": [2, 4], "ssmpc": [2, 4]}}
+FULL = {"N": {"psmpc-fixed": [5, 10, 20, 50, 100, 200], "psmpc-fixed-regions": [5, 10, 20, 50, 100, 200],
+              "psmpc-fixed-sparse": [5, 10, 20, 50, 100, 200], "psmpc": [5, 10, 20, 40], "ssmpc": [5, 10, 15]},
+        "n": {"psmpc-fixed": [2, 5, 10, 20, 50, 100], "psmpc-fixed-regions": [2, 5, 10, 20, 50, 100],
+              "psmpc-fixed-sparse": [2, 5, 10, 20, 50, 100], "psmpc": [2, 4, 8], "ssmpc": [2, 4, 8]}}
+QUICK = {"N": {"psmpc-fixed": [5, 20, 50], "psmpc-fixed-regions": [5, 20, 50], "psmpc-fixed-sparse": [5, 20, 50],
+               "psmpc": [5, 10], "ssmpc": [5, 10]},
+         "n": {"psmpc-fixed": [2, 10, 20], "psmpc-fixed-regions": [2, 10, 20], "psmpc-fixed-sparse": [2, 10, 20],
+               "psmpc": [2, 4], "ssmpc": [2, 4]}}
+# steps per closed loop: the region variant's median needs enough steps past the first solves
+STEPS = {"psmpc-fixed-regions": 60}
 
 
 def random_plant(n: int, seed: int = 0):
@@ -49,9 +55,12 @@ def random_plant(n: int, seed: int = 0):
 
 
 def _controller(method: str, system, noise, cons, N: int, terminal: bool):
-    if method in ("psmpc-fixed", "psmpc-fixed-sparse"):
+    if method.startswith("psmpc-fixed"):
         d = design_psmpc(system, noise, cons, 1.0, 1.0, N, terminal_set=terminal)
-        return partial(SparseFixedGainPSMPC if method.endswith("sparse") else FixedGainPSMPC, d)
+        if method == "psmpc-fixed-sparse":
+            return partial(SparseFixedGainPSMPC, d)
+        # "psmpc-fixed": every QP on DAQP, the formulation's own cost; "-regions": the default controller
+        return partial(FixedGainPSMPC, d, explicit_regions=method == "psmpc-fixed-regions")
     if method == "psmpc":
         d = design_psmpc(system, noise, cons, 1.0, 1.0, N, variant="optimised", terminal_set=terminal)
         return partial(OptimisedGainPSMPC, d)
@@ -59,8 +68,9 @@ def _controller(method: str, system, noise, cons, N: int, terminal: bool):
     return partial(ScenarioMPC, d)
 
 
-def step_time(method: str, n: int, N: int, steps: int = 12) -> float:
+def step_time(method: str, n: int, N: int, steps: int | None = None) -> float:
     """Median on-line step time (s) of ``method`` on the random plant of size n with horizon N."""
+    steps = steps or STEPS.get(method, 12)
     system, noise, cons, x0 = random_plant(n)
     factory = _controller(method, system, noise, cons, N, terminal=n <= 10)
     sc = Scenario(system, noise, tuple(cons), factory, x0, steps, np.eye(n), np.eye(system.m))

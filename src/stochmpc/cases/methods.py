@@ -87,8 +87,11 @@ def _build_fixed(case):
     design = _design_from_case(case, "fixed")
     form = case.controller.qp_formulation
     sparse = form == "sparse" or (form == "auto" and design.N * design.m >= SPARSE_FROM)
-    return design, partial(SparseFixedGainPSMPC if sparse else FixedGainPSMPC, design,
-                           case.simulation.constraints_from, case.preview, case.controller.reset_policy)
+    if sparse:
+        return design, partial(SparseFixedGainPSMPC, design, case.simulation.constraints_from, case.preview,
+                               case.controller.reset_policy)
+    return design, partial(FixedGainPSMPC, design, case.simulation.constraints_from, case.preview,
+                           case.controller.reset_policy, case.controller.explicit_regions)
 
 
 def _build_optimised(case):

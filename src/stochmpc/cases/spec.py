@@ -34,7 +34,7 @@ CONTROLLER_KEYS = {"method", "horizon", "Q", "R", "Q_L", "tightening", "epsilon"
                    "input_bounds", "disturbance_bound", "scenario_confidence", "removed_samples",
                    "terminal_inputs", "tube_inputs", "terminal_horizon", "av_loss", "av_floor", "av_cap",
                    "av_forgetting", "av_max_relaxed", "terminal_set", "overrides", "robust_policy", "gain_R",
-                   "reset_policy", "qp_formulation"}
+                   "reset_policy", "qp_formulation", "explicit_regions"}
 SIMULATION_KEYS = {"x0", "steps", "runs", "seed", "constraints_from"}
 TIGHTENINGS = ("gaussian", "cantelli", "quantile")
 
@@ -65,6 +65,7 @@ class ControllerSpec:
     robust_policy: str = "disturbance-feedback"   # robust: affine DF (2.13) or a fixed-gain robust tube
     reset_policy: str = "cost"            # p-SMPC: S1 vs S2 by cost (§3.2.4) or S1 whenever feasible
     qp_formulation: str = "auto"          # psmpc-fixed: condensed dense QP (DAQP) or sparse (PIQP); auto by size
+    explicit_regions: bool = True         # psmpc-fixed (dense): answer from the last critical region when valid
     gain_R: np.ndarray | None = None      # tube methods: R of the LQ problem giving the tube gain K (default R)
 
 
@@ -260,6 +261,7 @@ def _parse_controller(t: dict, system: LinearSystem) -> ControllerSpec:
         qp_formulation=_choice("controller.qp_formulation", t.get("qp_formulation", "auto"),
                                ("auto", "dense", "sparse")),
         reset_policy=_choice("controller.reset_policy", t.get("reset_policy", "cost"), ("cost", "feasible")),
+        explicit_regions=_boolean("controller.explicit_regions", t.get("explicit_regions", True)),
         gain_R=weight_matrix("controller.gain_R", t["gain_R"], system.m, definite=True) if "gain_R" in t else None,
         robust_policy=_choice("controller.robust_policy", t.get("robust_policy", "disturbance-feedback"),
                               ("disturbance-feedback", "tube")))

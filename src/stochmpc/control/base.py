@@ -7,6 +7,8 @@ new closed loop at time 0. Distributed schemes run one such object per agent.
 
 from __future__ import annotations
 
+import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -63,3 +65,29 @@ def accept_design(design, kind: type, hint: str):
     if not isinstance(design, kind):
         raise InputError("design", f"must be a {kind.__name__} (see {hint})")
     return design
+
+
+# offline data of controllers, per (design object, kind): built by the first controller on a design
+_OFFLINE: dict[tuple[int, str], tuple[weakref.ref, dict]] = {}
+
+
+def adopt_offline(controller, kind: str, build: Callable[[], None]) -> None:
+    """Give ``controller`` the offline attributes ``build`` sets, building them once per design object.
+
+    A Monte Carlo campaign builds one controller per run (so that every run starts from the same
+    state whatever the executor); the matrices of its problem depend on the design alone and are
+    computed by the first controller on a design, then shared, read-only, by the next ones.
+    ``build`` must set only attributes that depend on ``controller.design`` and nothing else.
+    """
+    design = controller.design
+    key = (id(design), kind)
+    entry = _OFFLINE.get(key)
+    if entry is not None and entry[0]() is design:
+        controller.__dict__.update(entry[1])
+        return
+    before = set(controller.__dict__)
+    build()
+    built = {name: value for name, value in controller.__dict__.items() if name not in before}
+    for stale in [k for k, (ref, _) in _OFFLINE.items() if ref() is None]:
+        del _OFFLINE[stale]
+    _OFFLINE[key] = (weakref.ref(design), built)

@@ -29,8 +29,17 @@ import numpy as np
 from .._checks import InputError, as_int, as_vector
 from ..design.psmpc import PSMPCDesign
 from ..model import Preview
-from .base import InfeasibleStart, StepInfo
-from .qp import INF, ParametricQP, PreviewTerms, SparseParametricQP, condensed_cost, prediction_matrices
+from .base import InfeasibleStart, StepInfo, adopt_offline
+from .qp import (
+    INF,
+    CriticalRegions,
+    ParametricQP,
+    PreviewTerms,
+    SparseParametricQP,
+    condensed_cost,
+    evaluate_region,
+    prediction_matrices,
+)
 
 
 @dataclass
@@ -78,14 +87,7 @@ class _PSMPCBase:
         self.design = design
         self.constraints_from = as_int("constraints_from", constraints_from, minimum=0)
         d = design
-        self._Wx = d.Bw @ d.W @ d.Bw.T
-        self._pred = prediction_matrices(d.A, d.B, d.K, d.N)
-        self._H, self._F, self._Y = condensed_cost(self._pred, d.Q, d.R, d.S)
-        self._build_rows()
-        # F, E and Y in one matrix: the QP data at x_bar_0 cost one matrix-vector product
-        self._stack = np.vstack([self._F, self._E, self._Y])
-        self._nf, self._ne = self._F.shape[0], self._E.shape[0]
-        self._jv0 = float(d.jv[0])
+        adopt_offline(self, "condensed", self._build_condensed)
         self.preview = preview
         self._preview = self._preview_terms(preview) if preview is not None else None
         self._pv_df = np.zeros(self._H.shape[0])
@@ -122,6 +124,18 @@ class _PSMPCBase:
         if t < self.constraints_from:
             b[(self._state_step >= 0) & (t + self._state_step < self.constraints_from)] = INF
         return f, b, const
+
+    def _build_condensed(self):
+        """The condensed QP of §3.2.4 in v (offline; shared by every controller on this design)."""
+        d = self.design
+        self._Wx = d.Bw @ d.W @ d.Bw.T
+        self._pred = prediction_matrices(d.A, d.B, d.K, d.N)
+        self._H, self._F, self._Y = condensed_cost(self._pred, d.Q, d.R, d.S)
+        self._build_rows()
+        # F, E and Y in one matrix: the QP data at x_bar_0 cost one matrix-vector product
+        self._stack = np.vstack([self._F, self._E, self._Y])
+        self._nf, self._ne = self._F.shape[0], self._E.shape[0]
+        self._jv0 = float(d.jv[0])
 
     def _build_rows(self):
         d, P = self.design, self._pred
@@ -280,24 +294,186 @@ class FixedGainPSMPC(_PSMPCBase):
     constraints_from : int
         First time step at which state constraints are enforced (as in the thesis' academic
         example, where x_0 lies outside the feasible region).
+    preview : Preview, optional
+        Known offsets and time-varying bounds (§4.3's weather forecast).
+    reset_policy : {"cost", "feasible"}
+        When S1 is applied (see the module docstring).
+    explicit_regions : bool
+        Answer S1 and S2 from the critical region of the last solve when the new parameter lies
+        in it (:class:`~stochmpc.control.qp.CriticalRegions`), and call DAQP only otherwise.
+        Same optimum (it is unique); off, every step calls the solver.
     """
 
     method = "psmpc-fixed"
 
     def __init__(self, design: PSMPCDesign, constraints_from: int = 0, preview: Preview | None = None,
-                 reset_policy: str = "cost"):
+                 reset_policy: str = "cost", explicit_regions: bool = True):
         if design.variant not in ("fixed", "of-fixed"):
             raise InputError("design", "psmpc-fixed needs a design with variant='fixed'")
+        self.explicit_regions = bool(explicit_regions)
         super().__init__(design, constraints_from, preview, reset_policy)
         # S2 in a workspace of its own: each problem warm-starts from its own last active set
         self._qp_predict = ParametricQP(self._H, self._G)
-        self._m = design.m
-        self._jv_list = [float(j) for j in design.jv]
+        adopt_offline(self, "fixed-gain", self._build_lean_step)
+        # the lean step covers the plain closed loop; a preview and the steps before
+        # constraints_from take the general path, which keeps the same state
+        self._lean = self.preview is None and type(self)._solve_reset is FixedGainPSMPC._solve_reset
+        self._use_regions = self._lean and self.explicit_regions and self._regions_s1 is not None
+        self._plan = None
+        self.region_hits = 0
+
+    # ------------------------------------------------------------------ the lean on-line step
+    def _build_lean_step(self):
+        """Matrices of the allocation-light step: everything x_t or the last plan decides, stacked.
+
+        With K_t = K_bar the plan is w = [v; x_bar_0], and the shifted candidate is linear in it,
+        w_c = T w (v_c = [v_1..v_{N-1}, 0], x_bar_0c = Phi x_bar_0 + B v_0), so its cost is the
+        quadratic form w' T'MT w and its start T w: one matrix-vector product per step.
+        """
+        d = self.design
+        n, m, nv = d.n, d.m, self._H.shape[0]
+        self._m = m
+        self._jv_list = [float(j) for j in d.jv]
         self._jv_last = len(self._jv_list) - 1
         # [v; x_bar0]' M [v; x_bar0] = 0.5 v'Hv + (F x_bar0)'v + x_bar0' Y x_bar0
         self._M = np.block([[0.5 * self._H, 0.5 * self._F], [0.5 * self._F.T, self._Y]])
-        self._Phi = design.Phi
-        self._zero_input = np.zeros(design.m)
+        self._Phi = d.Phi
+        self._zero_input = np.zeros(m)
+        # one product with x_t gives f, E x_t, Y x_t (S1 data), the k = 0 state rows (admissibility)
+        # and K_bar x_t (the input): u_t = K_bar x_t + v_0 whichever plan is applied
+        self._x_stack = np.vstack([self._F, self._E, d.state_rows.reshape(-1, n), self._Y, d.K])
+        nf, ne, ns = self._nf, self._ne, len(d.state_rows)
+        self._ne_s1, self._check_now = ne, ns > 0
+        self._sl_f, self._sl_rows = slice(0, nf), slice(nf, nf + ne + ns)
+        self._sl_y1, self._sl_k = slice(nf + ne + ns, nf + ne + ns + n), slice(nf + ne + ns + n, nf + ne + ns + n + m)
+        self._sl_e, self._sl_y = slice(nf, nf + ne), slice(nf + ne, nf + ne + n)       # in self._stack (S2)
+        # S1's right-hand sides and, after them, the k = 0 state rows the measurement must satisfy
+        self._b0_rows = np.concatenate([self._b_tables[0], d.state_rhs[0] if ns else np.zeros(0)])
+        self._x_shape = (n,)
+        T = np.zeros((nv + n, nv + n))
+        T[: nv - m, m:nv] = np.eye(nv - m)
+        T[nv:, :m] = d.B
+        T[nv:, nv:] = self._Phi
+        self._candidate_map = np.vstack([T.T @ self._M @ T, T[nv:]])
+        self._nw = nv + n
+        self._regions_s1 = self._regions_s2 = None
+        if self._G.shape[0]:
+            # critical regions depend on the problem alone: every controller of this design shares them
+            C = d.state_rows.reshape(-1, n)
+            self._regions_s1 = CriticalRegions(self._H, self._G, self._F, self._E, self._Y, betas=self._b_tables[:1],
+                                               checks=(C, self._b0_rows[ne:], 1e-12), outputs=d.K,
+                                               after=self._candidate_map)
+            self._regions_s2 = CriticalRegions(self._H, self._G, self._F, self._E, self._Y, betas=self._b_tables,
+                                               after=self._candidate_map)
+
+    @property
+    def _prev(self) -> Plan | None:
+        """The plan applied at the last step (built on demand from the lean step's state)."""
+        if self._plan is None and self._w is not None:
+            d, w, J, nv = self.design, self._w, self._J, self._H.shape[0]
+            xbar0, v = w[nv:], w[:nv]
+            self._plan = Plan(xbar0, self._zero_cov if J == 0 else d.covariance(J), None, None, self._cost,
+                              self._strategy, J, ubar0=d.K @ xbar0 + v[:self._m], gain0=d.K, v=v)
+        return self._plan
+
+    @_prev.setter
+    def _prev(self, plan: Plan | None) -> None:
+        self._plan, self._q_next = plan, None
+        self._w = None if plan is None else np.concatenate([plan.v, plan.xbar0])
+        if plan is not None:
+            self._J, self._cost, self._strategy = plan.accumulated, plan.cost, plan.strategy
+
+    def reset(self) -> None:
+        super().reset()
+        self._s1_region = self._s2_active = None      # what this loop's last S1 and S2 solves found
+
+    def step(self, x) -> np.ndarray:
+        """The sequential procedure of §3.2.4 (see :meth:`_PSMPCBase.step`), with the same choices
+        and numbers, in a handful of array operations (no plan objects on the common path)."""
+        if not self._lean or self.t < self.constraints_from:
+            return super().step(x)
+        x = np.asarray(x, dtype=float)
+        if x.shape != self._x_shape:
+            x = as_vector("x", x, self.design.n)
+        t = self.t
+        cost1, Kx, w1, q1 = self._solve_reset_lean(x)
+        w = self._w
+        if w is None:
+            if cost1 is None:
+                raise InfeasibleStart(f"x0: the {self.method} problem is infeasible at the initial state "
+                                      f"{np.array2string(x, precision=4)} (S1 has no solution)")
+            return self._apply_lean(w1, q1, Kx, 0, cost1, "reset", t)
+        if cost1 is not None and self.reset_policy == "feasible":
+            return self._apply_lean(w1, q1, Kx, 0, cost1, "reset", t)
+        q = self._q_next if self._q_next is not None else np.dot(self._candidate_map, w)
+        J = self._J + 1
+        jv = self._jv_list[J if J < self._jv_last else self._jv_last]
+        cost_c = w.dot(q[: self._nw]) + jv                         # the shifted candidate, §3.4.1
+        if cost1 is not None and cost1 <= cost_c:
+            return self._apply_lean(w1, q1, Kx, 0, cost1, "reset", t)
+        w2, q2, cost2 = self._solve_predict_lean(q[self._nw:], J, jv)
+        if w2 is None:
+            return self._apply_fallback(x, t)
+        if cost1 is not None and cost1 <= cost2:
+            return self._apply_lean(w1, q1, Kx, 0, cost1, "reset", t)
+        return self._apply_lean(w2, q2, Kx, J, cost2, "predict", t)
+
+    def _solve_reset_lean(self, x):
+        """S1 at x_t: (cost or None, K_bar x_t, plan w = (v, x_t), candidate data or None).
+
+        From the critical region of the last S1 solve if x_t lies in it, else from DAQP.
+        """
+        region = self._s1_region
+        if region is not None:
+            hit = evaluate_region(region, x)
+            if hit is not None:
+                self.region_hits += 1
+                w1, value, Kx, q1 = hit
+                return value + self._jv0, Kx, w1, q1                   # (3.17), S1
+        a = np.dot(self._x_stack, x)
+        slack = self._b0_rows - a[self._sl_rows]
+        ne = self._ne_s1
+        # (3.9) at k = 0 with X = 0: S1 exists only if the measurement satisfies the state rows
+        if self._check_now and slack[ne + slack[ne:].argmin()] < -1e-12:
+            return None, a[self._sl_k], None, None
+        v1, fval, status = self._qp.solve(a[self._sl_f], slack[:ne])
+        if status != "optimal":
+            return None, a[self._sl_k], None, None
+        if self._use_regions:
+            self._s1_region = self._regions_s1.find(np.flatnonzero(self._qp.last_duals > 0).tobytes())
+        return fval + x.dot(a[self._sl_y1]) + self._jv0, a[self._sl_k], np.concatenate((v1, x)), None
+
+    def _solve_predict_lean(self, xc, J, jv):
+        """S2 from the candidate's x_bar_t and table row J: (w, candidate data, cost) or Nones."""
+        row = J if J < self._b_last else self._b_last
+        if self._s2_active is not None:
+            # the active set of the last S2 solve, at this step's table row
+            region = self._regions_s2.find(self._s2_active, row)
+            hit = evaluate_region(region, xc) if region is not None else None
+            if hit is not None:
+                self.region_hits += 1
+                return hit[0], hit[3], hit[1] + jv                     # (3.17), S2
+        a2 = np.dot(self._stack, xc)
+        v2, fval, status = self._qp_predict.solve(a2[self._sl_f], self._b_tables[row] - a2[self._sl_e])
+        if status != "optimal":
+            return None, None, None
+        if self._use_regions:
+            self._s2_active = np.flatnonzero(self._qp_predict.last_duals > 0).tobytes()
+        return np.concatenate((v2, xc)), None, fval + xc.dot(a2[self._sl_y]) + jv
+
+    def _apply_lean(self, w, q_next, Kx, J, cost, strategy, t) -> np.ndarray:
+        self._plan, self._w, self._q_next, self._J, self._cost, self._strategy = None, w, q_next, J, cost, strategy
+        self.info = StepInfo(strategy=strategy, cost=cost)
+        self.t = t + 1
+        return Kx + w[: self._m]                                      # (3.28) with K_t = K_bar
+
+    def _apply_fallback(self, x, t) -> np.ndarray:
+        candidate = self._shifted_candidate()
+        self.info = StepInfo(strategy="predict", fallback=True, cost=candidate.cost,
+                             infeasible=not self._admissible(candidate, t))
+        self._prev = candidate
+        self.t = t + 1
+        return candidate.input_for(x)
 
     def _plan_from_v(self, v, xbar0, X0, accumulated, strategy, jv, fval) -> Plan:
         # with K_t = K_bar, u_bar_0 = K_bar x_bar_0 + v_0: the plan is carried by v alone

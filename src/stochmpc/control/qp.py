@@ -79,38 +79,57 @@ class ParametricQP:
         self._lower = np.full(G.shape[0], -INF)
         self._ready = False
         self.last_exitflag = None
-        self.last_duals = None
+        self._info = None
         self.calls = 0
 
     def solve(self, f: np.ndarray, b: np.ndarray):
-        """Return (v, value of 0.5 v'Hv + f'v, status) with status in {"optimal", "infeasible", "failed"}."""
+        """Return (v, value of 0.5 v'Hv + f'v, status) with status in {"optimal", "infeasible", "failed"}.
+
+        The hot path of every condensed controller: one DAQP update and solve, then the check
+        that the solution satisfies the problem's own rows. Its cost is measured against the
+        bare DAQP call in ``stochmpc bench``.
+        """
         self.calls += 1
+        if not self._ready:
+            return self._first_solve(f, b)
+        self._model.update(f=f, bupper=b)
+        v, fval, flag, self._info = self._model.solve()
+        self.last_exitflag = flag
+        if flag == 1 or flag == 2:
+            return self._checked(v, fval, b)
+        return None, np.inf, "infeasible" if flag == EXIT_INFEASIBLE else "failed"
+
+    @property
+    def last_duals(self):
+        """Multipliers of the rows at the last solve (None before the first)."""
+        info = self._info
+        return info.get("lam") if isinstance(info, dict) else None
+
+    def _first_solve(self, f, b):
         if self.G.shape[0] == 0:
             v = -np.linalg.solve(self.H, f)
             return v, float(0.5 * v @ self.H @ v + f @ v), "optimal"
-        if not self._ready:
-            flag, _ = self._model.setup(self.H, f, self.G, b, self._lower, np.zeros(self.G.shape[0], dtype=np.int32))
-            if flag < 0:
-                # DAQP can detect infeasibility already in setup; it then keeps no workspace,
-                # so the next call sets up again
-                self.last_exitflag = int(flag)
-                return None, np.inf, "infeasible" if flag == EXIT_INFEASIBLE else "failed"
-            self._ready = True
-        else:
-            self._model.update(f=f, bupper=b)
-        v, fval, flag, info = self._model.solve()
-        self.last_exitflag = int(flag)
-        self.last_duals = info.get("lam") if isinstance(info, dict) else None
-        if flag in EXIT_OPTIMAL:
-            v = np.asarray(v, dtype=float)
-            # never trust a solution that does not satisfy the problem's own constraints
-            excess = self.G @ v - b
-            if excess.max() <= 1e-6 or (excess <= 1e-6 * np.maximum(1.0, np.abs(b))).all():
-                return v, float(fval), "optimal"
-            return v, float(fval), "failed"
-        if flag == EXIT_INFEASIBLE:
-            return None, np.inf, "infeasible"
-        return None, np.inf, "failed"
+        flag, _ = self._model.setup(self.H, f, self.G, b, self._lower, np.zeros(self.G.shape[0], dtype=np.int32))
+        if flag < 0:
+            # DAQP can detect infeasibility already in setup; it then keeps no workspace,
+            # so the next call sets up again
+            self.last_exitflag = int(flag)
+            return None, np.inf, "infeasible" if flag == EXIT_INFEASIBLE else "failed"
+        self._ready = True
+        v, fval, flag, self._info = self._model.solve()
+        self.last_exitflag = flag
+        if flag == 1 or flag == 2:
+            return self._checked(v, fval, b)
+        return None, np.inf, "infeasible" if flag == EXIT_INFEASIBLE else "failed"
+
+    def _checked(self, v, fval, b):
+        """Never trust a solution that does not satisfy the problem's own rows (10^-6, relative above 1)."""
+        excess = np.dot(self.G, v)
+        excess -= b
+        worst = excess.argmax()       # argmax, not max: a fraction of the reduction's fixed cost
+        if excess[worst] <= 1e-6 or (excess <= 1e-6 * np.maximum(1.0, np.abs(b))).all():
+            return v, fval, "optimal"
+        return v, fval, "failed"
 
 
 class PreviewTerms:
@@ -222,3 +241,123 @@ class SparseParametricQP:
         if status == self._piqp.PIQP_PRIMAL_INFEASIBLE:
             return None, np.inf, "infeasible"
         return None, np.inf, "failed"
+
+
+
+class CriticalRegions:
+    """Pieces of the explicit solution of a parametric QP, learned on-line from the solver's active sets.
+
+    The problem is  min 0.5 v'Hv + (F p)'v  s.t.  G v <= beta_j - E p,  with the parameter p (the
+    state the plan starts from) and a row beta_j of the right-hand-side table (S1 uses row 0, S2
+    the row of its accumulated noise steps). For an active set A whose rows G_A are linearly
+    independent, the KKT conditions give the optimum and its multipliers as affine functions of p,
+    valid on the critical region where the multipliers are non-negative and every row holds (the
+    pieces of explicit MPC: Bemporad, Morari, Dua and Pistikopoulos, Automatica 38, 2002). A region
+    is built the first time the solver reports its active set; later a step first tries the region
+    it used last. If both conditions hold there, the KKT conditions are met and, H being positive
+    definite, the point is the unique optimum: no solver call is needed. Otherwise the solver runs.
+
+    The conditions are checked to 10^-9, tighter than the solver's own 10^-6, so a parameter near
+    a region's boundary goes to the solver. A region depends only on the problem, A and j: one
+    store serves every controller built on the same problem, and a hit returns the same numbers
+    whichever controller built the region.
+
+    Parameters
+    ----------
+    H, G, F, E : arrays
+        The problem data, as above.
+    Y : array
+        The constant p'Yp of the cost: the value returned is 0.5 v'Hv + (Fp)'v + p'Yp.
+    betas : array
+        The table rows beta_j, one per row.
+    checks : (C, gamma, tol), optional
+        Extra conditions C p <= gamma + tol that a region must also satisfy (S1's state rows at
+        k = 0, which the QP does not contain).
+    outputs : array, optional
+        Rows O whose product O p a hit also returns (K_bar x_t, for the input).
+    after : array, optional
+        Rows T whose product with w = (v, p) a hit also returns (the next step's candidate data).
+    capacity : int
+        Regions kept; past it, new regions are built for the step that needs them but not stored.
+    """
+
+    TOL = 1e-9
+
+    def __init__(self, H, G, F, E, Y, betas, checks=None, outputs=None, after=None, capacity: int = 1024):
+        self.H, self.G, self.F, self.E, self.Y = H, G, F, E, Y
+        Hinv = np.linalg.inv(H)
+        self._Hinv = 0.5 * (Hinv + Hinv.T)
+        self._HinvF = self._Hinv @ F
+        n_p = F.shape[1]
+        self.betas = np.atleast_2d(np.asarray(betas, dtype=float))
+        self._checks = checks if checks is not None else (np.zeros((0, n_p)), np.zeros(0), 0.0)
+        self._outputs = outputs if outputs is not None else np.zeros((0, n_p))
+        self._after = after if after is not None else np.zeros((0, H.shape[0] + n_p))
+        self.capacity = capacity
+        self._store: dict = {}
+
+    def __len__(self) -> int:
+        return len(self._store)
+
+    def find(self, active: bytes, row: int = 0):
+        """The region of an active set (``np.intp`` row indices as bytes) at table row ``row``; None if degenerate."""
+        key = (row, active)
+        store = self._store
+        if key in store:
+            return store[key]
+        region = self._build(np.frombuffer(active, dtype=np.intp), row)
+        if len(store) < self.capacity:
+            store[key] = region
+        return region
+
+    def _build(self, active: np.ndarray, row: int):
+        H, G, F, E, Hinv = self.H, self.G, self.F, self.E, self._Hinv
+        nv, n_p = H.shape[0], F.shape[1]
+        beta = self.betas[row]
+        GA = G[active]
+        if GA.shape[0] > nv or (GA.shape[0] and np.linalg.matrix_rank(GA) < GA.shape[0]):
+            return None                                   # LICQ fails: degenerate sets stay with the solver
+        HG = Hinv @ GA.T
+        if GA.shape[0]:
+            S = GA @ HG
+            Lp = -np.linalg.solve(S, GA @ self._HinvF - E[active])    # multipliers: lam_A = Lp p + lc
+            lc = -np.linalg.solve(S, beta[active])
+        else:
+            Lp, lc = np.zeros((0, n_p)), np.zeros(0)
+        Vp = -self._HinvF - HG @ Lp                                 # optimum: v = Vp p + vc
+        vc = -HG @ lc
+        Qp = 0.5 * Vp.T @ H @ Vp + F.T @ Vp + self.Y                # value: p'Qp p + qc'p + c
+        Qp = 0.5 * (Qp + Qp.T)
+        qc = Vp.T @ H @ vc + F.T @ vc
+        C, gamma, ctol = self._checks
+        Wp = np.vstack([Vp, np.eye(n_p)])                           # the plan w = (v, p) = Wp p + wc
+        wc = np.concatenate([vc, np.zeros(n_p)])
+        rows = np.vstack([-Lp, G @ Vp + E, C, Qp, Wp, self._outputs, self._after @ Wp])
+        const = np.concatenate([-lc - self.TOL, G @ vc - beta - self.TOL, -gamma - ctol,   # all <= 0 inside
+                                qc, wc, np.zeros(self._outputs.shape[0]), self._after @ wc])
+        n_check = Lp.shape[0] + G.shape[0] + C.shape[0]
+        return _Region(np.ascontiguousarray(rows), const, n_check, n_p, nv, self._outputs.shape[0],
+                       float(0.5 * vc @ H @ vc))
+
+
+def evaluate_region(region, p: np.ndarray):
+    """(w = (v, p), value, outputs, after) if p lies in ``region``, else None."""
+    out = np.dot(region.rows, p)
+    out += region.const
+    if out[out[: region.n_check].argmax()] > 0.0:
+        return None
+    return out[region.w], p.dot(out[region.q]) + region.c, out[region.o], out[region.after]
+
+
+class _Region:
+    """One critical region, stacked so that evaluating it is one matrix-vector product."""
+
+    __slots__ = ("rows", "const", "n_check", "q", "w", "o", "after", "c")
+
+    def __init__(self, rows, const, n_check, n_p, nv, n_out, c):
+        self.rows, self.const, self.n_check, self.c = rows, const, n_check, c
+        start = n_check + n_p
+        self.q = slice(n_check, start)
+        self.w = slice(start, start + nv + n_p)
+        self.o = slice(start + nv + n_p, start + nv + n_p + n_out)
+        self.after = slice(start + nv + n_p + n_out, rows.shape[0])

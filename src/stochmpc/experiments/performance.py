@@ -21,7 +21,11 @@ def exp_bench(ctx: Context) -> dict:
             rows.append(row("speed-up over cvxpy compiled once", e["speedup_vs_cvxpy"], None, method=e["method"],
                             case=e["case"]))
             rows.append(row("ratio to the DAQP floor", e["ratio_to_floor"], None, method=e["method"], case=e["case"],
-                            qp_solves_per_step=e["qp_solves_per_step"]))
+                            qp_solves_per_step=round(e["qp_solves_per_step"], 3),
+                            solver_calls_per_step=round(e["solver_calls_per_step"], 3)))
+        if "ours_without_regions" in e:
+            rows.append(row("ratio to the DAQP floor, every QP on DAQP", e["ratio_to_floor_without_regions"], None,
+                            method=e["method"], case=e["case"]))
     for p in doc["peers"]:
         rows.append(row("do-mpc nominal MPC time per step", p["do_mpc_nominal"]["median_ms"] / 1e3, None,
                         method=None, unit="s", case=p["case"]))
@@ -36,7 +40,10 @@ def exp_bench(ctx: Context) -> dict:
     return experiment("bench", "Benchmarks: time per step, ours beside the thesis (MATLAB) and the peers", rows, [],
                       "Medians on this machine (quick settings; `stochmpc bench` measures more). The thesis' "
                       "times are its MATLAB implementation's (Tables 4.1, 4.2). do-mpc solves the same nominal "
-                      "MPC with IPOPT; cvxpy the same S1 QP (OSQP) compiled once with parameters.")
+                      "MPC with IPOPT; cvxpy the same S1 QP (OSQP) compiled once with parameters. The DAQP floor is "
+                      "one bare DAQP update + solve of the S1 QP, timed after each of our steps; psmpc-fixed answers "
+                      "most QPs from the critical region of its last solve (explicit_regions), so it can call the "
+                      "solver less than once per step.")
 
 
 def exp_scaling(ctx: Context) -> dict:
@@ -61,8 +68,10 @@ def exp_scaling(ctx: Context) -> dict:
                             median_step=times))
     return experiment("scaling", "How the step time grows with N and n (random plants, box chance constraints)", rows,
                       ["scaling.png"], "Exponent: slope of log time against log size over the larger half of the "
-                      "points. psmpc-fixed is the condensed QP on DAQP, psmpc-fixed-sparse the block-banded QP on "
-                      "PIQP, psmpc the SDP on Clarabel, ssmpc the scenario QP with greedy removal.")
+                      "points. psmpc-fixed is the condensed QP with every solve on DAQP, psmpc-fixed-regions the "
+                      "default controller (answers from critical regions where it can, DAQP otherwise), "
+                      "psmpc-fixed-sparse the block-banded QP on PIQP, psmpc the SDP on Clarabel, ssmpc the "
+                      "scenario QP with greedy removal.")
 
 
 EXPERIMENTS = {"bench": exp_bench, "scaling": exp_scaling}
