@@ -115,3 +115,17 @@ def test_explicit_regions_case_key():
     data["controller"]["explicit_regions"] = "no"
     with pytest.raises(ValueError, match="^controller.explicit_regions: must be true or false, got 'no'$"):
         case_from_dict(data)
+
+
+def test_shared_offline_data_goes_with_its_design():
+    import gc
+
+    from stochmpc.control import base
+
+    design, scenario = scenario_for(builtin_case("academic"), "psmpc-fixed")
+    scenario.controller_factory()
+    key = (id(design), "fixed-gain")
+    assert key in base._OFFLINE
+    del design, scenario
+    gc.collect()
+    assert key not in base._OFFLINE

@@ -88,6 +88,5 @@ def adopt_offline(controller, kind: str, build: Callable[[], None]) -> None:
     before = set(controller.__dict__)
     build()
     built = {name: value for name, value in controller.__dict__.items() if name not in before}
-    for stale in [k for k, (ref, _) in _OFFLINE.items() if ref() is None]:
-        del _OFFLINE[stale]
-    _OFFLINE[key] = (weakref.ref(design), built)
+    # the entry goes with its design (ids are reused, so the weak reference also guards lookups)
+    _OFFLINE[key] = (weakref.ref(design, lambda _ref, key=key: _OFFLINE.pop(key, None)), built)

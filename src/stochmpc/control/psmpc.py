@@ -16,8 +16,13 @@ At every step the sequential procedure of §3.2.4 runs:
    did not admit.
 
 :class:`FixedGainPSMPC` (``psmpc-fixed``) keeps K_t = K_bar; S2 is the same QP with other
-vectors. :class:`OptimisedGainPSMPC` (``psmpc``) solves S2 as the SDP (3.30)-(3.36), built once
-in cvxpy with parameters x_bar_{t|t-1}, X_{t|t-1}.
+vectors. Its step is written for speed: one stacked product per problem, no plan objects, and
+most QPs answered from the critical region of an earlier solve (the piece of the explicit law,
+certified by the KKT conditions; :class:`~stochmpc.control.qp.CriticalRegions`), so the solver
+is called only when the state leaves that region.
+
+:class:`OptimisedGainPSMPC` (``psmpc``) solves S2 as the SDP (3.30)-(3.36), built once in cvxpy
+with parameters x_bar_{t|t-1}, X_{t|t-1}.
 """
 
 from __future__ import annotations

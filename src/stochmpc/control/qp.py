@@ -277,13 +277,15 @@ class CriticalRegions:
         Rows O whose product O p a hit also returns (K_bar x_t, for the input).
     after : array, optional
         Rows T whose product with w = (v, p) a hit also returns (the next step's candidate data).
-    capacity : int
-        Regions kept; past it, new regions are built for the step that needs them but not stored.
+    capacity_bytes : int
+        Memory for stored regions (a region of a large problem holds a (rows x n) matrix); past
+        it, new regions are built for the step that needs them but not stored.
     """
 
     TOL = 1e-9
 
-    def __init__(self, H, G, F, E, Y, betas, checks=None, outputs=None, after=None, capacity: int = 1024):
+    def __init__(self, H, G, F, E, Y, betas, checks=None, outputs=None, after=None,
+                 capacity_bytes: int = 32 * 2**20):
         self.H, self.G, self.F, self.E, self.Y = H, G, F, E, Y
         Hinv = np.linalg.inv(H)
         self._Hinv = 0.5 * (Hinv + Hinv.T)
@@ -293,7 +295,8 @@ class CriticalRegions:
         self._checks = checks if checks is not None else (np.zeros((0, n_p)), np.zeros(0), 0.0)
         self._outputs = outputs if outputs is not None else np.zeros((0, n_p))
         self._after = after if after is not None else np.zeros((0, H.shape[0] + n_p))
-        self.capacity = capacity
+        self.capacity_bytes = capacity_bytes
+        self.stored_bytes = 0
         self._store: dict = {}
 
     def __len__(self) -> int:
@@ -306,8 +309,10 @@ class CriticalRegions:
         if key in store:
             return store[key]
         region = self._build(np.frombuffer(active, dtype=np.intp), row)
-        if len(store) < self.capacity:
+        size = 0 if region is None else region.rows.nbytes + region.const.nbytes
+        if self.stored_bytes + size <= self.capacity_bytes:
             store[key] = region
+            self.stored_bytes += size
         return region
 
     def _build(self, active: np.ndarray, row: int):
