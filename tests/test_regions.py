@@ -89,6 +89,27 @@ def test_regions_change_no_decision_of_the_closed_loop(case_name):
     assert with_regions.region_hits > daqp_calls       # most QPs never reach the solver
 
 
+@pytest.mark.parametrize("case_name", ["academic", "four-room"])
+def test_tube_regions_change_no_input(case_name):
+    from stochmpc.control.tube import TubeMPC
+
+    _, scenario = scenario_for(builtin_case(case_name), "tsmpc")
+    with_regions = scenario.controller_factory()
+    plain = TubeMPC(with_regions.design, with_regions.constraints_from, explicit_regions=False)
+    steps = min(scenario.steps, 60)
+    for seed in range(4):
+        w = noise_sequence(scenario.noise, np.random.SeedSequence(seed), steps)
+        x = scenario.x0.copy()
+        with_regions.reset()
+        plain.reset()
+        for t in range(steps):
+            u, u_plain = with_regions.step(x), plain.step(x)
+            np.testing.assert_allclose(u, u_plain, atol=1e-9)
+            assert with_regions.info.cost == pytest.approx(plain.info.cost, rel=1e-9, abs=1e-12)
+            x = scenario.system.step(x, u_plain, w[t])
+    assert plain.region_hits == 0 and with_regions.region_hits > with_regions._qp.calls
+
+
 def test_controllers_on_one_design_share_the_offline_problem():
     case = builtin_case("academic")
     design, scenario = scenario_for(case, "psmpc-fixed")

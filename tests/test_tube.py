@@ -71,7 +71,8 @@ def test_tsmpc_is_recursively_feasible_on_vertex_disturbances_and_its_candidate_
 
 def test_solver_failure_applies_the_shifted_plan_and_counts_it():
     system, noise, cons = _small()
-    ctrl = TubeMPC(design_tsmpc(system, noise, cons, 1.0, 1.0, 4))
+    # every step on the solver (a critical region would answer x1 without calling it)
+    ctrl = TubeMPC(design_tsmpc(system, noise, cons, 1.0, 1.0, 4), explicit_regions=False)
     x = np.array([0.9, -0.3])
     ctrl.step(x)
     v_prev = ctrl._v_prev.copy()

@@ -137,7 +137,8 @@ def _build_robust(case):
         return _baseline(case, lambda c: design_tsmpc(case.system, case.noise, list(case.constraints), c.Q, c.R,
                                                       c.horizon, tightening="worst-case", bound=c.disturbance_bound,
                                                       inputs="robust", terminal_horizon=c.terminal_horizon,
-                                                      terminal=c.terminal_set, gain_R=c.gain_R), TubeMPC)
+                                                      terminal=c.terminal_set, gain_R=c.gain_R),
+                         partial(TubeMPC, explicit_regions=case.controller.explicit_regions))
     if case.preview is not None:
         raise InputError("controller.robust_policy", "affine disturbance feedback does not take a preview; use "
                          "robust_policy = \"tube\"")
@@ -157,7 +158,7 @@ def _build_tsmpc(case):
                                                   c.horizon, tightening=c.tightening, bound=c.disturbance_bound,
                                                   inputs=c.tube_inputs, terminal_horizon=c.terminal_horizon,
                                                   terminal=c.terminal_set, gain_R=c.gain_R),
-                     TubeMPC)
+                     partial(TubeMPC, explicit_regions=case.controller.explicit_regions))
 
 
 def _build_avsmpc(case):

@@ -65,7 +65,7 @@ class ControllerSpec:
     robust_policy: str = "disturbance-feedback"   # robust: affine DF (2.13) or a fixed-gain robust tube
     reset_policy: str = "cost"            # p-SMPC: S1 vs S2 by cost (§3.2.4) or S1 whenever feasible
     qp_formulation: str = "auto"          # psmpc-fixed: condensed dense QP (DAQP) or sparse (PIQP); auto by size
-    explicit_regions: bool = True         # psmpc-fixed (dense): answer from the last critical region when valid
+    explicit_regions: bool = True         # psmpc-fixed (dense), tsmpc: answer from the last critical region when valid
     gain_R: np.ndarray | None = None      # tube methods: R of the LQ problem giving the tube gain K (default R)
 
 

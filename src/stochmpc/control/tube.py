@@ -15,28 +15,63 @@ import numpy as np
 from .._checks import as_int, as_vector
 from ..design.tube import AverageViolationDesign, TubeDesign
 from ..model import Preview
-from .base import InfeasibleStart, StepInfo, accept_design
-from .qp import INF, ParametricQP, PreviewTerms, condensed_cost, prediction_matrices
+from .base import InfeasibleStart, StepInfo, accept_design, adopt_offline
+from .qp import INF, CriticalRegions, ParametricQP, PreviewTerms, condensed_cost, evaluate_region, prediction_matrices
 
 FEAS_TOL = 1e-7
 SOFT_PENALTY = 1e4
 
 
 class TubeMPC:
-    """``tsmpc``: stochastic tube MPC with the offline tightenings of (4.4) and terminal set (4.5)."""
+    """``tsmpc``: stochastic tube MPC with the offline tightenings of (4.4) and terminal set (4.5).
+
+    Parameters
+    ----------
+    design : TubeDesign
+        From :func:`~stochmpc.design.tube.design_tsmpc`.
+    constraints_from : int
+        First time step at which state constraints are enforced.
+    preview : Preview, optional
+        Known offsets and time-varying bounds.
+    soften : bool, optional
+        Soften the state rows (exact l1 penalty) when the problem is infeasible; default: when
+        the design has no terminal set.
+    explicit_regions : bool
+        Answer from the critical region of the last solve when x_t lies in it (t-SMPC without a
+        preview; :class:`~stochmpc.control.qp.CriticalRegions`). Same optimum; off, every step
+        calls the solver.
+    """
 
     method = "tsmpc"
     measures = "state"
     design_type = TubeDesign
 
     def __init__(self, design: TubeDesign, constraints_from: int = 0, preview: Preview | None = None,
-                 soften: bool | None = None):
+                 soften: bool | None = None, explicit_regions: bool = True):
         self.design = accept_design(design, self.design_type, f"stochmpc.design.tube.design_{self.method}")
         self.constraints_from = as_int("constraints_from", constraints_from, minimum=0)
         d = design
         # without a terminal set nothing guarantees feasibility: soften the state rows rather than
         # apply a stale plan (default); with one, infeasibility means noise beyond the bound
         soften = len(d.terminal_h) == 0 if soften is None else bool(soften)
+        adopt_offline(self, "tube", self._build_offline)
+        self.preview = preview
+        self._preview = None
+        if preview is not None:
+            self._preview = PreviewTerms(preview, self._pred, d.A + d.B @ d.K, d.Q, d.R, d.K, d.P, *self._preview_rows)
+        self._qp = ParametricQP(self._H, self._G)
+        self._soft_qp = None
+        self.soften = soften
+        # t-SMPC's table is fixed, so its solves have critical regions (av-SMPC rewrites its rows)
+        self.explicit_regions = bool(explicit_regions)
+        self._use_regions = (self.explicit_regions and preview is None and self._regions is not None
+                             and type(self)._rhs is TubeMPC._rhs and type(self)._observe is TubeMPC._observe)
+        self.region_hits = 0
+        self.reset()
+
+    def _build_offline(self):
+        """The condensed QP in v (offline; shared by every controller on this design)."""
+        d = self.design
         self._pred = pred = prediction_matrices(d.A, d.B, d.K, d.N)
         self._H, self._F, self._Y = condensed_cost(pred, d.Q, d.R, d.P)      # (4.6), v = 0 after N
         G, E, b0, step, row = [], [], [], [], []
@@ -62,19 +97,15 @@ class TubeMPC:
         self._state_step = np.array(step)
         self._state_row = np.array(row)
         self._nv = nv
-        self.preview = preview
-        self._preview = None
-        if preview is not None:
-            self._preview = PreviewTerms(preview, pred, d.A + d.B @ d.K, d.Q, d.R, d.K, d.P, pstep, vecs, psrc)
-        self._qp = ParametricQP(self._H, self._G)
-        self._soft_qp = None
-        self.soften = soften
-        self.reset()
+        self._preview_rows = (pstep, vecs, psrc)
+        self._regions = (CriticalRegions(self._H, self._G, self._F, self._E, self._Y, betas=self._b0[None],
+                                         outputs=d.K) if self._G.shape[0] else None)
 
     # ------------------------------------------------------------------ lifecycle
     def reset(self) -> None:
         self.t = 0
         self._v_prev: np.ndarray | None = None
+        self._region = None          # the critical region of this loop's last solve
         self.info = StepInfo()
 
     def _rhs(self, x: np.ndarray) -> np.ndarray:
@@ -121,6 +152,17 @@ class TubeMPC:
         if x.shape != (d.n,):
             x = as_vector("x", x, d.n)
         self._observe(x)
+        regions = self._use_regions and self.t >= self.constraints_from
+        if regions and self._region is not None:
+            hit = evaluate_region(self._region, x)
+            if hit is not None:            # x_t in the last solve's critical region: its optimum, exactly
+                w, value, Kx, _ = hit
+                v = w[: self._nv]
+                self.region_hits += 1
+                self.info = StepInfo(cost=value)
+                self._v_prev = v
+                self.t += 1
+                return v[: d.m] + Kx
         b = self._rhs(x)
         f = self._F @ x
         cross = 0.0
@@ -134,6 +176,8 @@ class TubeMPC:
             softened = status == "optimal"
         if status == "optimal":
             self.info = StepInfo(cost=float(fval + x @ self._Y @ x + cross), softened=softened)
+            if regions and not softened:
+                self._region = self._regions.find(np.flatnonzero(self._qp.last_duals > 0).tobytes())
         elif self._v_prev is not None:
             v = np.concatenate([self._v_prev[d.m:], np.zeros(d.m)])
             ok = bool((self._G @ v <= b + FEAS_TOL * np.maximum(1.0, np.abs(b))).all())
