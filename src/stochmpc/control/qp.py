@@ -90,12 +90,22 @@ class ParametricQP:
         bare DAQP call in ``stochmpc bench``.
         """
         self.calls += 1
-        if not self._ready:
-            return self._first_solve(f, b)
-        self._model.update(f=f, bupper=b)
+        if self._ready:
+            self._model.update(f=f, bupper=b)
+        else:
+            if self.G.shape[0] == 0:
+                v = -np.linalg.solve(self.H, f)
+                return v, float(0.5 * v @ self.H @ v + f @ v), "optimal"
+            flag, _ = self._model.setup(self.H, f, self.G, b, self._lower, np.zeros(self.G.shape[0], dtype=np.int32))
+            if flag < 0:
+                # DAQP can detect infeasibility already in setup; it then keeps no workspace,
+                # so the next call sets up again
+                self.last_exitflag = int(flag)
+                return None, np.inf, "infeasible" if flag == EXIT_INFEASIBLE else "failed"
+            self._ready = True
         v, fval, flag, self._info = self._model.solve()
         self.last_exitflag = flag
-        if flag == 1 or flag == 2:
+        if flag in EXIT_OPTIMAL:
             return self._checked(v, fval, b)
         return None, np.inf, "infeasible" if flag == EXIT_INFEASIBLE else "failed"
 
@@ -104,23 +114,6 @@ class ParametricQP:
         """Multipliers of the rows at the last solve (None before the first)."""
         info = self._info
         return info.get("lam") if isinstance(info, dict) else None
-
-    def _first_solve(self, f, b):
-        if self.G.shape[0] == 0:
-            v = -np.linalg.solve(self.H, f)
-            return v, float(0.5 * v @ self.H @ v + f @ v), "optimal"
-        flag, _ = self._model.setup(self.H, f, self.G, b, self._lower, np.zeros(self.G.shape[0], dtype=np.int32))
-        if flag < 0:
-            # DAQP can detect infeasibility already in setup; it then keeps no workspace,
-            # so the next call sets up again
-            self.last_exitflag = int(flag)
-            return None, np.inf, "infeasible" if flag == EXIT_INFEASIBLE else "failed"
-        self._ready = True
-        v, fval, flag, self._info = self._model.solve()
-        self.last_exitflag = flag
-        if flag == 1 or flag == 2:
-            return self._checked(v, fval, b)
-        return None, np.inf, "infeasible" if flag == EXIT_INFEASIBLE else "failed"
 
     def _checked(self, v, fval, b):
         """Never trust a solution that does not satisfy the problem's own rows (10^-6, relative above 1)."""
@@ -241,7 +234,6 @@ class SparseParametricQP:
         if status == self._piqp.PIQP_PRIMAL_INFEASIBLE:
             return None, np.inf, "infeasible"
         return None, np.inf, "failed"
-
 
 
 class CriticalRegions:
