@@ -9,6 +9,7 @@ Timing is measured here, never in a pass/fail test.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import platform
 import time
@@ -28,8 +29,6 @@ def _thesis_seconds(method: str, case_name: str):
 
 def _closed_loop_times(scenario, steps: int, seed: int = 0) -> np.ndarray:
     """Step times (s) of one closed loop of ``steps`` steps (the simulator's own timing)."""
-    import dataclasses
-
     return simulate(dataclasses.replace(scenario, steps=steps), np.random.SeedSequence(seed)).step_times
 
 
@@ -111,18 +110,15 @@ def _reference_times(design, scenario, steps: int, rebuild: bool = False) -> np.
     return np.array(out)
 
 
-def _latency_with_floor(scenario, steps: int, seed: int, regions: bool = True):
+def _latency_with_floor(scenario, steps: int, seed: int):
     """Per-step times (s) of our step and, on the same states, of the bare solver.
 
     The floor is one DAQP ``update`` + ``solve`` of the S1 QP on prebuilt data, through DAQP's own
     Python interface, with no check, no bookkeeping and no plan: the cost of a step that calls the
     solver once. It runs on a second controller's workspace (ours keeps its warm start) right after
-    each of our steps, so both see the same machine state. ``regions=False`` switches off the
-    critical-region answers of ``psmpc-fixed``, so every QP goes to DAQP.
+    each of our steps, so both see the same machine state.
     """
     ctrl = scenario.controller_factory()
-    if not regions and hasattr(ctrl, "_use_regions"):
-        ctrl.explicit_regions = ctrl._use_regions = False
     probe = scenario.controller_factory()
     w = noise_sequence(scenario.noise, np.random.SeedSequence(seed), steps)
     x, ours, floor = scenario.x0.copy(), [], []
@@ -310,8 +306,11 @@ def run_bench(json_path=None, quick: bool = False, parts=("latency", "peers", "m
                  "ratio_to_floor": float(np.median(ours) / np.median(floor)),
                  **_solves_per_step(scenario, steps),
                  "thesis_s": _thesis_seconds(method, case_name)}
-        if method == "psmpc-fixed":
-            pairs = [_latency_with_floor(scenario, steps, seed, regions=False) for seed in range(reps)]
+        if method == "psmpc-fixed":          # the same, with every QP on DAQP
+            plain_case = dataclasses.replace(case, controller=dataclasses.replace(case.controller,
+                                                                                  explicit_regions=False))
+            _, plain_scenario = scenario_for(plain_case, method)
+            pairs = [_latency_with_floor(plain_scenario, steps, seed) for seed in range(reps)]
             plain, plain_floor = np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
             entry["ours_without_regions"] = _stats(plain)
             entry["ratio_to_floor_without_regions"] = float(np.median(plain) / np.median(plain_floor))
