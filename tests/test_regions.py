@@ -65,15 +65,10 @@ def test_linearly_dependent_active_rows_are_left_to_the_solver():
     assert regions.find(np.array([0, 2], dtype=np.intp).tobytes()) is not None
 
 
-@pytest.mark.parametrize("case_name", ["academic", "double-integrator", "four-room"])
-def test_regions_change_no_decision_of_the_closed_loop(case_name):
-    case = builtin_case(case_name)
-    _, scenario = scenario_for(case, "psmpc-fixed")
-    with_regions = scenario.controller_factory()
-    plain = sm.FixedGainPSMPC(with_regions.design, with_regions.constraints_from,
-                              reset_policy=with_regions.reset_policy, explicit_regions=False)
-    steps = min(scenario.steps, 60)
-    for seed in range(4):
+def _assert_same_closed_loops(scenario, with_regions, plain, runs=4, steps=60):
+    """Both controllers see the states of ``plain``'s closed loop; inputs, strategies and costs must agree."""
+    steps = min(scenario.steps, steps)
+    for seed in range(runs):
         w = noise_sequence(scenario.noise, np.random.SeedSequence(seed), steps)
         x = scenario.x0.copy()
         with_regions.reset()
@@ -85,6 +80,15 @@ def test_regions_change_no_decision_of_the_closed_loop(case_name):
             assert with_regions.info.cost == pytest.approx(plain.info.cost, rel=1e-9, abs=1e-12)
             x = scenario.system.step(x, u_plain, w[t])
     assert plain.region_hits == 0
+
+
+@pytest.mark.parametrize("case_name", ["academic", "double-integrator", "four-room"])
+def test_regions_change_no_decision_of_the_closed_loop(case_name):
+    _, scenario = scenario_for(builtin_case(case_name), "psmpc-fixed")
+    with_regions = scenario.controller_factory()
+    plain = sm.FixedGainPSMPC(with_regions.design, with_regions.constraints_from,
+                              reset_policy=with_regions.reset_policy, explicit_regions=False)
+    _assert_same_closed_loops(scenario, with_regions, plain)
     daqp_calls = with_regions._qp.calls + with_regions._qp_predict.calls
     assert with_regions.region_hits > daqp_calls       # most QPs never reach the solver
 
@@ -96,18 +100,8 @@ def test_tube_regions_change_no_input(case_name):
     _, scenario = scenario_for(builtin_case(case_name), "tsmpc")
     with_regions = scenario.controller_factory()
     plain = TubeMPC(with_regions.design, with_regions.constraints_from, explicit_regions=False)
-    steps = min(scenario.steps, 60)
-    for seed in range(4):
-        w = noise_sequence(scenario.noise, np.random.SeedSequence(seed), steps)
-        x = scenario.x0.copy()
-        with_regions.reset()
-        plain.reset()
-        for t in range(steps):
-            u, u_plain = with_regions.step(x), plain.step(x)
-            np.testing.assert_allclose(u, u_plain, atol=1e-9)
-            assert with_regions.info.cost == pytest.approx(plain.info.cost, rel=1e-9, abs=1e-12)
-            x = scenario.system.step(x, u_plain, w[t])
-    assert plain.region_hits == 0 and with_regions.region_hits > with_regions._qp.calls
+    _assert_same_closed_loops(scenario, with_regions, plain)
+    assert with_regions.region_hits > with_regions._qp.calls
 
 
 def test_controllers_on_one_design_share_the_offline_problem():
