@@ -46,6 +46,10 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--workers", type=int, help="local worker processes (default: number of cores)")
         q.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address (tcp://host:8786)")
         q.add_argument("--quiet", action="store_true", help="no progress bar")
+        q.add_argument("--agents-on-dask", action="store_true", dest="agents_on_dask",
+                       help="network cases: every agent of a closed loop as its own Dask actor (on --scheduler, "
+                            "else a local cluster); results identical to in-process")
+        q.add_argument("--animate", metavar="PATH", help="fleet cases: an animation of one run")
     r = sub.add_parser("reproduce", help="run thesis experiments and write a report")
     r.add_argument("experiments", nargs="*", metavar="EXPERIMENT")
     r.add_argument("--quick", action="store_true", help="fewer Monte Carlo runs")
@@ -70,6 +74,19 @@ def _executor(address):
         return Client(address, timeout="10s")
     except (OSError, TimeoutError) as err:
         raise InputError("--scheduler", f"cannot connect to {address} ({err})") from None
+
+
+def _actor_client(address):
+    """(client, cluster): the scheduler's, or a local cluster's (closed by the caller)."""
+    if address:
+        return _executor(address), None
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise InputError("--agents-on-dask", "needs Dask distributed (pip install 'stochmpc[dask]')") from None
+    cluster = LocalCluster(n_workers=min(2, os.cpu_count() or 1), threads_per_worker=1, processes=True,
+                           dashboard_address=None)
+    return Client(cluster), cluster
 
 
 def _progress_wanted(args) -> bool:
@@ -98,7 +115,14 @@ def _run_like(args, methods: list[str]) -> None:
     for m in methods:
         get_method(m, "--methods" if args.command == "compare" else "--method")
     case = resolve_case(args.case)
-    executor = _executor(args.scheduler)
+    if args.animate:
+        raise InputError("--animate", f"case {case.name!r} has no robots to animate (fleet cases of Chapters 7-8)")
+    actors, cluster = None, None
+    if args.agents_on_dask:
+        if case.network is None:
+            raise InputError("--agents-on-dask", f"case {case.name!r} is not a network case: it has no agents")
+        actors, cluster = _actor_client(args.scheduler)
+    executor = None if actors is not None else _executor(args.scheduler)
     if args.workers is not None and args.workers < 1:
         raise InputError("--workers", f"must be >= 1, got {args.workers}")
     keep = 10**9 if args.save_trajectories else (100 if args.plot else 0)
@@ -108,7 +132,8 @@ def _run_like(args, methods: list[str]) -> None:
             try:
                 runs.append(run_case(case, m, runs=args.runs, steps=args.steps, seed=args.seed,
                                      workers=args.workers, executor=executor, progress=_progress_wanted(args),
-                                     keep_trajectories=keep))
+                                     keep_trajectories=keep,
+                                     agents_on_dask=actors if get_method(m).family == "network" else None))
             except InputError as err:
                 # compare: a method without a design on this case is a result, not a failure of the others
                 if args.command != "compare" or (len(skipped) == len(methods) - 1 and not runs):
@@ -117,6 +142,10 @@ def _run_like(args, methods: list[str]) -> None:
     finally:
         if executor is not None:
             executor.close()
+        if actors is not None:
+            actors.close()
+        if cluster is not None:
+            cluster.close()
     print(format_table([r.document for r in runs]))
     for s in skipped:
         print(f"{s['method']}: no design on this case ({s['field']}: {s['reason']})")

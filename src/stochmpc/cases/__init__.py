@@ -8,7 +8,8 @@ from .._checks import InputError
 from .methods import METHODS, Method, get_method
 from .spec import Case, ControllerSpec, SimulationSpec, case_from_dict, load_case_file
 
-BUILTIN = ("double-integrator", "academic", "four-room", "building", "of-double-integrator")
+BUILTIN = ("double-integrator", "academic", "four-room", "building", "of-double-integrator", "four-tank",
+           "four-tank-unit-noise", "tank-chain-64", "tank-grid-1024")
 
 
 def builtin_case(name: str) -> Case:

@@ -171,6 +171,23 @@ def _build_avsmpc(case):
                      AverageViolationMPC)
 
 
+def _build_dpsmpc(case):
+    """Chapter 6: the network design once, centrally; one agent factory per subsystem."""
+    from ..control.distributed import DPSMPCAgent
+    from ..design.distributed import design_dpsmpc
+
+    if case.network is None:
+        raise InputError("method", "dpsmpc is a distributed method: it needs a network case ([network])")
+    _no_preview(case, "dpsmpc")
+    spec, c = case.network, case.controller
+    design = design_dpsmpc(spec.network, Q=list(spec.Q), R=list(spec.R), N=c.horizon, tightening=c.tightening,
+                           gain=c.gain, variance_weights=c.variance_weights, nominal_set_scale=c.nominal_set_scale)
+    net = spec.network
+    factories = tuple(partial(DPSMPCAgent, design.agents[i], [net.agents[j].n for j in net.neighbours(i)])
+                      for i in range(net.M))
+    return design, factories
+
+
 METHODS: dict[str, Method] = {
     "psmpc": Method("psmpc", "Ch. 3",
                     "state feedback; additive white noise with known covariance, any support; gains optimised "
@@ -216,6 +233,12 @@ METHODS: dict[str, Method] = {
                        "control gains optimised on-line (LMIs (5.61)-(5.69), convex-concave iterations for "
                        "M~ = M^-1), linearised tightening (5.32); gaussian or cantelli",
                        _build_of_optimised),
+    "dpsmpc": Method("dpsmpc", "Ch. 6 (6.29)",
+                     "network case; dynamically coupled subsystems (6.1), local state/input chance constraints, any "
+                     "noise law with known covariance (gaussian or cantelli); decentralised gain (LMI or local LQ), "
+                     "block-diagonal variance bound (6.13) exchanged with the neighbours, rectangular RPI box Z, "
+                     "one QP pair per agent per step",
+                     _build_dpsmpc, family="network"),
 }
 
 

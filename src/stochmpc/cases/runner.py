@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from .._checks import InputError, as_int
 from ..control.base import InfeasibleStart
 from ..sim import MonteCarloResult, Scenario, monte_carlo
+from ..sim.network import NetworkScenario
 from .methods import get_method
-from .spec import Case
+from .spec import CENTRAL_LIMIT, Case
 
 
 @dataclass
@@ -22,13 +24,20 @@ class CaseRun:
     document: dict
 
 
-def scenario_for(case: Case, method: str, steps: int | None = None):
-    """(design, Scenario) of ``method`` on ``case``."""
+def scenario_for(case: Case, method: str, steps: int | None = None, actors=None):
+    """(design, Scenario) of ``method`` on ``case`` (a NetworkScenario for distributed methods)."""
     m = get_method(method, "--method")
     case = case.for_method(method)
-    design, factory = m.build(case)
     sim = case.simulation
     steps = sim.steps if steps is None else as_int("--steps", steps, minimum=1)
+    if m.family == "network":
+        return network_scenario(case, m, steps, actors)
+    if case.network is not None and not case.constraints:
+        raise InputError("--method", f"{method} would control the collective system ({case.system.n} states) from "
+                         f"one place; network cases carry the centralised problem up to {CENTRAL_LIMIT} states")
+    if actors is not None:
+        raise InputError("--agents-on-dask", f"{method} is not a distributed method: it has no agents")
+    design, factory = m.build(case)
     if case.preview is not None and steps + case.controller.horizon > case.preview.length:
         raise InputError("--steps", f"the case's preview covers {case.preview.length - case.controller.horizon} "
                          "closed-loop steps")
@@ -38,20 +47,94 @@ def scenario_for(case: Case, method: str, steps: int | None = None):
     return design, scenario
 
 
+def network_scenario(case: Case, m, steps: int, actors=None):
+    """(design, NetworkScenario) of a distributed method on a network case."""
+    import time
+
+    import scipy.sparse as sp
+
+    t0 = time.perf_counter()
+    design, factories = m.build(case)
+    design_s = time.perf_counter() - t0
+    net = case.network.network
+    cons, owner = [], []
+    for i, a in enumerate(net.agents):
+        for c in a.constraints:
+            cons.append(dataclasses.replace(c, name=f"{a.name}: {c.name}"))
+            owner.append(i)
+    sc = NetworkScenario(net, factories, case.network.x0, steps, sp.block_diag(case.network.Q, format="csr"),
+                         sp.block_diag(case.network.R, format="csr"), tuple(cons), tuple(owner),
+                         case.simulation.constraints_from, net.collective_noise(), actors)
+    object.__setattr__(design, "_wall_design_s", design_s)
+    return design, sc
+
+
 def run_case(case: Case, method: str | None = None, *, runs: int | None = None, steps: int | None = None,
              seed: int | None = None, workers: int | None = None, executor=None, progress: bool = False,
-             keep_trajectories: int = 0) -> CaseRun:
-    """Closed-loop Monte Carlo of one method on one case (``stochmpc run``)."""
+             keep_trajectories: int = 0, agents_on_dask=None) -> CaseRun:
+    """Closed-loop Monte Carlo of one method on one case (``stochmpc run``).
+
+    ``agents_on_dask``: a Dask client; every agent of a distributed method runs as its own actor there
+    (the runs themselves then go one after the other in this process).
+    """
+    import time
+
     method = method or case.controller.method
-    design, scenario = scenario_for(case, method, steps)
+    t0 = time.perf_counter()
+    design, scenario = scenario_for(case, method, steps, agents_on_dask)
+    design_s = time.perf_counter() - t0
     _check_start(scenario)
+    if agents_on_dask is not None:
+        workers, executor = 1, None
     runs = case.simulation.runs if runs is None else as_int("--runs", runs, minimum=1)
     seed = case.simulation.seed if seed is None else as_int("--seed", seed, minimum=0)
     result = monte_carlo(scenario, runs, seed, workers=workers, executor=executor, progress=progress,
                          keep_trajectories=keep_trajectories)
     family = get_method(method).family
-    doc = result.document(case.name, method, strategies=family == "psmpc", softened=family == "nominal")
+    doc = result.document(case.name, method, strategies=family in ("psmpc", "network"), softened=family == "nominal")
+    if case.network is not None:
+        extra, agent_of = network_fields(case, result, design, family, design_s)
+        doc.update(extra)
+        for row, name in zip(doc["constraints"], agent_of):
+            row["agent"] = name
     return CaseRun(case, method, design, result, doc)
+
+
+def network_fields(case: Case, result: MonteCarloResult, design, family: str, design_s: float) -> dict:
+    """The fields a network run adds to the result document (contract §6); also labels every constraint row."""
+    net = case.network.network
+    owner = result.scenario.constraint_owner if family == "network" else case.constraint_agent
+    steps = result.runs * result.scenario.steps
+
+    def times(hist, maximum):
+        if hist is None or int(hist.sum()) == 0:
+            return None
+        return {"median": 1e3 * result.step_time_quantile(0.5, hist), "p95": 1e3 * result.step_time_quantile(0.95, hist),
+                "max": 1e3 * maximum}
+
+    distributed = family == "network"
+    out = {"agents": net.names, "collisions": None, "goal_reached": None,
+           "agent_step_time_ms": times(result.agent_time_hist, result.agent_time_max) if distributed else None,
+           "network_step_time_ms": times(result.time_hist, result.time_max),
+           "messages_per_step": result.messages / steps if distributed else None,
+           "message_floats_per_step": result.message_floats / steps if distributed else None,
+           "design_time_s": design_s,
+           "theorem3": ({"trace_Xss": design.trace_Xss, "gain": design.gain, "variance_weights": design.variance_weights,
+                         "nominal_set_scale": design.nominal_set_scale} if distributed else None)}
+    return out, [net.names[i] for i in owner]
+
+
+def _check_start_network(scenario) -> None:
+    from ..sim.network import InProcessAgents, Router
+
+    agents = InProcessAgents(scenario.agent_factories)
+    net = scenario.network
+    inboxes = Router([net.influenced(j) for j in range(net.M)]).route(agents.initial_outboxes())
+    for a, x, inbox in zip(agents.agents, net.split(scenario.x0), inboxes):
+        try:
+            a.step(x, inbox)
+        except InfeasibleStart as err:
+            raise InputError("simulation.x0", str(err).split(": ", 1)[-1]) from None
 
 
 def compare_case(case: Case, methods: list[str], **kwargs) -> list[CaseRun]:
@@ -87,8 +170,10 @@ def reference_rows(case: Case, runs: list[CaseRun]) -> list[dict]:
     return out
 
 
-def _check_start(scenario: Scenario) -> None:
+def _check_start(scenario) -> None:
     """Fail early, as a user error, when the problem is infeasible at x0."""
+    if isinstance(scenario, NetworkScenario):
+        return _check_start_network(scenario)
     ctrl = scenario.controller_factory()
     first = scenario.x0 if getattr(ctrl, "measures", "state") == "state" else scenario.system.C @ scenario.x0
     try:

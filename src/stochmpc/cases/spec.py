@@ -24,7 +24,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 TOP_KEYS = {"name", "description", "section", "system", "noise", "measurement_noise", "constraints",
-            "controller", "simulation", "reference", "building"}
+            "controller", "simulation", "reference", "building", "network"}
 BUILDING_KEYS = {"days", "start_day", "p_comfort", "p_input"}
 REFERENCE_KEYS = {"method", "violation", "step_time_s", "constraints", "at_step", "source"}
 SYSTEM_KEYS = {"A", "B", "Bw", "C"}
@@ -34,7 +34,8 @@ CONTROLLER_KEYS = {"method", "horizon", "Q", "R", "Q_L", "tightening", "epsilon"
                    "input_bounds", "disturbance_bound", "scenario_confidence", "removed_samples",
                    "terminal_inputs", "tube_inputs", "terminal_horizon", "av_loss", "av_floor", "av_cap",
                    "av_forgetting", "av_max_relaxed", "terminal_set", "overrides", "robust_policy", "gain_R",
-                   "reset_policy", "qp_formulation", "explicit_regions"}
+                   "reset_policy", "qp_formulation", "explicit_regions", "gain", "variance_weights",
+                   "nominal_set_scale"}
 SIMULATION_KEYS = {"x0", "steps", "runs", "seed", "constraints_from"}
 TIGHTENINGS = ("gaussian", "cantelli", "quantile")
 
@@ -67,6 +68,9 @@ class ControllerSpec:
     qp_formulation: str = "auto"          # psmpc-fixed: condensed dense QP (DAQP) or sparse (PIQP); auto by size
     explicit_regions: bool = True         # psmpc-fixed (dense), tsmpc: answer from the last critical region when valid
     gain_R: np.ndarray | None = None      # tube methods: R of the LQ problem giving the tube gain K (default R)
+    gain: str = "auto"                    # dpsmpc: decentralised K by LMI, local LQ, or LQ when it satisfies all assumptions
+    variance_weights: str = "auto"        # dpsmpc: weights of the bound (6.13): Lemma 5's uniform count or proportional
+    nominal_set_scale: float | None = None   # dpsmpc: theta of X_hat_0 = theta s (§6.3 trade-off); None: automatic
 
 
 @dataclass(frozen=True)
@@ -113,6 +117,8 @@ class Case:
     reference: tuple[Reference, ...] = ()
     preview: Preview | None = None
     method_controllers: dict = field(default_factory=dict, repr=False)   # [controller.overrides.<method>]
+    network: object = None            # network cases: a cases.network.NetworkSpec (the collective case is the rest)
+    constraint_agent: tuple = ()      # network cases: the agent index of every scalar constraint
 
     def for_method(self, method: str) -> Case:
         """The case as ``method`` sees it: its ``[controller.overrides.<method>]`` applied."""
@@ -180,12 +186,12 @@ def _parse_noise(t: dict, where: str, dim: int) -> NoiseModel:
     return noise
 
 
-def _parse_constraints(items, system: LinearSystem):
+def _parse_constraints(items, system: LinearSystem, prefix: str = "constraints"):
     if not isinstance(items, list):
-        raise InputError("constraints", "must be an array of tables ([[constraints]])")
+        raise InputError(prefix, f"must be an array of tables ([[{prefix}]])")
     out, source = [], []
     for i, t in enumerate(items):
-        where = f"constraints[{i}]"
+        where = f"{prefix}[{i}]"
         if not isinstance(t, dict):
             raise InputError(where, "must be a table")
         _unknown_keys(t, CONSTRAINT_KEYS, where)
@@ -264,7 +270,12 @@ def _parse_controller(t: dict, system: LinearSystem) -> ControllerSpec:
         explicit_regions=_boolean("controller.explicit_regions", t.get("explicit_regions", True)),
         gain_R=weight_matrix("controller.gain_R", t["gain_R"], system.m, definite=True) if "gain_R" in t else None,
         robust_policy=_choice("controller.robust_policy", t.get("robust_policy", "disturbance-feedback"),
-                              ("disturbance-feedback", "tube")))
+                              ("disturbance-feedback", "tube")),
+        gain=_choice("controller.gain", t.get("gain", "auto"), ("auto", "lmi", "lq")),
+        variance_weights=_choice("controller.variance_weights", t.get("variance_weights", "auto"),
+                                 ("auto", "uniform", "proportional")),
+        nominal_set_scale=(as_scalar("controller.nominal_set_scale", t["nominal_set_scale"], positive=True)
+                           if "nominal_set_scale" in t else None))
 
 
 def _parse_overrides(t: dict, system: LinearSystem) -> dict:
@@ -372,6 +383,8 @@ def _expand_building(data: dict):
 def case_from_dict(data: dict, default_name: str = "case") -> Case:
     """Validate a parsed case document and build the :class:`Case`."""
     _unknown_keys(data, TOP_KEYS, "")
+    if "network" in data:
+        return _network_case(data, default_name)
     preview = None
     if "building" in data:
         data, preview = _expand_building(data)
@@ -401,6 +414,42 @@ def case_from_dict(data: dict, default_name: str = "case") -> Case:
                 system=system, noise=noise, constraints=constraints, constraint_source=source,
                 controller=controller, simulation=simulation, measurement_noise=mnoise, raw=data,
                 reference=reference, preview=preview, method_controllers=overrides)
+
+
+CENTRAL_LIMIT = 512   # collective states up to which a network case also carries the centralised problem
+
+
+def _network_case(data: dict, default_name: str) -> Case:
+    """A ``[network]`` case: the network (for distributed methods) and its collective system (for the others)."""
+    from .network import collective_tables, parse_network
+
+    for key in ("system", "noise", "constraints", "measurement_noise", "building"):
+        if key in data:
+            raise InputError(key, "a network case describes its plant in [network]; remove it")
+    spec, extra = parse_network(data, _parse_noise, _parse_constraints)
+    tables = collective_tables(spec, data, extra["x0"])
+    net = spec.network
+    A, B, Bw = net.collective_A(), net.collective_B(), net.collective_Bw()
+    system = LinearSystem(A, B, Bw)
+    ctrl_t = dict(tables["controller"])
+    ctrl_t.setdefault("method", "dpsmpc")
+    controller = _parse_controller(ctrl_t, system)
+    simulation = _parse_simulation(tables["simulation"], system)
+    overrides = _parse_overrides(ctrl_t, system)
+    if system.n <= CENTRAL_LIMIT:
+        constraints, owner = net.collective_constraints()
+    else:
+        constraints, owner = [], []
+    spec = dataclasses.replace(spec, Q=tables["Q"], R=tables["R"], x0=simulation.x0)
+    name = data.get("name", default_name)
+    if not isinstance(name, str) or not name:
+        raise InputError("name", "must be a non-empty string")
+    reference = _parse_reference(data.get("reference", []), len(constraints), simulation.steps)
+    return Case(name=name, description=str(data.get("description", "")), section=str(data.get("section", "")),
+                system=system, noise=net.collective_noise(), constraints=tuple(constraints),
+                constraint_source=tuple(range(len(constraints))), controller=controller, simulation=simulation,
+                raw=data, reference=reference, method_controllers=overrides, network=spec,
+                constraint_agent=tuple(owner))
 
 
 def _parse_reference(items, n_constraints: int, steps: int) -> tuple[Reference, ...]:

@@ -38,6 +38,10 @@ class Scenario:
     measurement_noise: NoiseModel | None = None
     preview: Preview | None = None     # known offsets (forecasts) and time-varying bounds
 
+    def run(self, seed: np.random.SeedSequence, keep_trajectory: bool = False) -> RunRecord:
+        """One closed loop (what a Monte Carlo batch calls; a network scenario has its own)."""
+        return simulate(self, seed, keep_trajectory)
+
 
 @dataclass
 class RunRecord:
@@ -52,6 +56,9 @@ class RunRecord:
     x: np.ndarray | None = None   # (steps + 1, n) if trajectories are kept
     u: np.ndarray | None = None   # (steps, m)
     run_index: int = -1           # set by the Monte Carlo
+    agent_step_times: np.ndarray | None = None   # networks: every agent's step, (steps * M,) seconds
+    messages: int = 0                            # networks: messages routed
+    message_floats: int = 0                      # networks: numbers they carried
 
 
 def noise_sequence(noise: NoiseModel, seed: np.random.SeedSequence, steps: int) -> np.ndarray:

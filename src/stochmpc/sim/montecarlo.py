@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .._checks import as_int
-from .closed_loop import RunRecord, Scenario, simulate
+from .closed_loop import RunRecord, Scenario
 from .stats import clopper_pearson
 
 TARGET_BATCH_S = 0.25           # local worker processes
@@ -53,6 +53,10 @@ class BatchSummary:
     input_abs_sum: np.ndarray
     mean_square_state: np.ndarray
     kept: list = field(default_factory=list)   # [(run index, RunRecord)]
+    agent_time_hist: np.ndarray | None = None   # networks: histogram of the agents' own steps
+    agent_time_max: float = 0.0
+    messages: int = 0
+    message_floats: int = 0
 
 
 def _summarise(indices, records: list[RunRecord], keep: list[bool], joint_rows: np.ndarray) -> BatchSummary:
@@ -60,6 +64,8 @@ def _summarise(indices, records: list[RunRecord], keep: list[bool], joint_rows: 
         r.run_index = int(i)
     V = np.array([r.violations for r in records])
     times = np.concatenate([r.step_times for r in records])
+    agent_times = [r.agent_step_times for r in records if r.agent_step_times is not None]
+    agent_times = np.concatenate(agent_times) if agent_times else None
     return BatchSummary(
         indices=np.asarray(indices, dtype=int),
         violation_counts=V.sum(axis=0).astype(np.int64),
@@ -71,7 +77,11 @@ def _summarise(indices, records: list[RunRecord], keep: list[bool], joint_rows: 
         cost=np.array([r.cost for r in records]),
         input_abs_sum=np.array([r.input_abs_sum for r in records]),
         mean_square_state=np.array([r.mean_square_state for r in records]),
-        kept=[(int(i), r) for i, r, k in zip(indices, records, keep) if k])
+        kept=[(int(i), r) for i, r, k in zip(indices, records, keep) if k],
+        agent_time_hist=(None if agent_times is None
+                         else np.bincount(np.searchsorted(TIME_BINS, agent_times), minlength=len(TIME_BINS) + 1)),
+        agent_time_max=float(agent_times.max()) if agent_times is not None and agent_times.size else 0.0,
+        messages=int(sum(r.messages for r in records)), message_floats=int(sum(r.message_floats for r in records)))
 
 
 def run_seed(seed: int, k: int) -> np.random.SeedSequence:
@@ -83,7 +93,7 @@ def run_batch(scenario: Scenario, seed: int, start: int, stop: int, keep_first: 
     """Simulate and reduce runs start..stop-1 (executed on a worker; only five numbers travel there)."""
     indices = range(start, stop)
     keep = [k < keep_first for k in indices]
-    records = [simulate(scenario, run_seed(seed, k), kk) for k, kk in zip(indices, keep)]
+    records = [scenario.run(run_seed(seed, k), kk) for k, kk in zip(indices, keep)]
     joint = np.array([i for i, c in enumerate(scenario.constraints) if c.kind != "input"], dtype=int)
     return _summarise(list(indices), records, keep, joint)
 
@@ -105,6 +115,10 @@ class MonteCarloResult:
     mean_square_state: np.ndarray
     records: list[RunRecord]       # the kept runs (``keep_trajectories``), in run order
     batches: int = 0
+    agent_time_hist: np.ndarray | None = None     # networks only
+    agent_time_max: float = 0.0
+    messages: int = 0
+    message_floats: int = 0
 
     @classmethod
     def empty(cls, scenario: Scenario, seed: int, runs: int) -> MonteCarloResult:
@@ -131,6 +145,11 @@ class MonteCarloResult:
             if not in_order:                  # batches from an executor may arrive out of order
                 self.records.sort(key=lambda r: r.run_index)
         self.batches += 1
+        if b.agent_time_hist is not None:
+            self.agent_time_hist = b.agent_time_hist if self.agent_time_hist is None else self.agent_time_hist + b.agent_time_hist
+            self.agent_time_max = max(self.agent_time_max, b.agent_time_max)
+        self.messages += b.messages
+        self.message_floats += b.message_floats
 
     def constraint_rows(self) -> list[dict]:
         sc = self.scenario
@@ -153,12 +172,13 @@ class MonteCarloResult:
     def totals(self) -> dict:
         return dict(self.counts)
 
-    def step_time_quantile(self, q: float) -> float:
+    def step_time_quantile(self, q: float, hist: np.ndarray | None = None) -> float:
         """Quantile of the step times from the histogram (bin centre, within 3 %), seconds."""
-        total = int(self.time_hist.sum())
+        hist = self.time_hist if hist is None else hist
+        total = int(hist.sum())
         if total == 0:
             return float("nan")
-        k = int(np.searchsorted(np.cumsum(self.time_hist), q * total, side="left"))
+        k = int(np.searchsorted(np.cumsum(hist), q * total, side="left"))
         edges = np.concatenate([[TIME_BINS[0]], TIME_BINS, [TIME_BINS[-1]]])
         return float(np.sqrt(edges[k] * edges[k + 1]))
 

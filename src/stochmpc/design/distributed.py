@@ -1,0 +1,743 @@
+"""Offline design of distributed p-SMPC for dynamically coupled subsystems (thesis Chapter 6, §6.1-6.3).
+
+Built once, centrally, as §6.3 prescribes; the result is a :class:`DPSMPCDesign` holding one
+:class:`AgentDesign` per subsystem, with nothing in it that an agent would need from the rest of
+the network at run time except the neighbours' variance bounds, which travel as messages.
+
+Steps (each a function below):
+
+1. a decentralised gain K = diag(K_i) (Assumption 2), by an LMI in the covariance form of the line of
+   work the thesis cites ([12]) with the coupling scaled as in Lemma 5, or the local LQ gains when they
+   already satisfy every assumption (``gain = "auto"``);
+2. the counts nu_j of Lemma 5 and the block-diagonal variance bound (6.12)-(6.13);
+3. X_bar_i of (6.21) (Assumption 4), as one sparse linear system, after checking that the positive
+   map of (6.13) contracts (otherwise no PSD solution exists);
+4. the boxes X_hat_0^[i], D^[i] (6.20) and the rectangular RPI box Z (Assumption 3), by one LP;
+5. the tightened sets (6.15), (6.16), (6.22), (6.24), Assumption 5 checked agent by agent;
+6. the terminal weights S_i (6.26) and terminal sets X_F^[i] (6.28);
+7. Theorem 3's X_ss and tr X_ss.
+
+Departures and choices, each stated in the report's notes:
+
+* **nu in (6.13).** (6.13) scales A_ij by sqrt(nu_i), nu_i = |{j : A_ji != 0}|. The proof of Lemma 5
+  (§6.4.1) bounds sum_{i,h} eta_i' F_ij X_j F_hj' eta_h by nu_j sum_i eta_i' F_ij X_j F_ij' eta_i
+  (Cauchy-Schwarz over the non-zero blocks of *column j* of F = A + B K), so block (i, j) must be scaled
+  by the count of its *source* j: X~_i+ = sum_j nu_j F_ij X~_j F_ij' + Bw_i W_i Bw_i', with
+  nu_j = |{h : F_hj != 0}|, j itself included. With the printed index X~ >= X fails on networks whose
+  agents influence different numbers of neighbours (a test exhibits one); we use the proof's count.
+* **(6.20)** prints A_ij X_hat_0^[i]; the disturbance d_i = sum_j A_ij x_hat_j lives in A_ij X_hat_0^[j].
+* **Sets are boxes.** X_hat_0^[i] and Z^[i] are origin-centred boxes, so the RPI condition of
+  Assumption 3 is linear in their half-widths and the whole of step 4 is one LP (HiGHS), sparse in M.
+  X_hat_0^[i] = theta * s_i, s_i the largest box of agent i's stationary tightened set (6.24a);
+  theta (``nominal_set_scale``) trades X_hat_0 against Z (§6.3). Its default maximises the smallest
+  relative width of X_hat_0 cap (X_bar_inf (-) Z), the region the nominal state may use.
+* **(6.26) by its least solution.** The least S_i satisfying the LMI (6.26) solves the Lyapunov equation
+  with the same data (sqrt(nu_i) F_ii is Schur under Assumption 4), so it is computed in closed form.
+* **Variance bound in time.** X~_0 = 0 (x_0 is measured); X~_t is the same sequence whatever the
+  initialisation, as in §6.2.3 (S2 uses var = 0 <= X~_t). It increases monotonically to X_bar, so every
+  tightened set shrinks monotonically to its (6.24) limit, which keeps the shifted plan admissible.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.optimize import linprog
+
+from .._checks import InputError, as_int, weight_matrix
+from ..chance.ffunc import f_factor
+from ..model import lqr_gain, spectral_radius
+from ..network import Network
+from ..sets import EmptyTerminalSet, Polytope, maximal_positive_invariant
+from .io import PersistentDesign
+
+GAINS = ("auto", "lmi", "lq")
+WEIGHTS = ("auto", "uniform", "proportional")
+TIGHTENINGS = ("gaussian", "cantelli")
+STRICT = 1e-6          # margin of the strict inequalities of the gain LMI, relative to the noise scale
+RHO_MAX = 1 - 1e-9     # a contraction must be strict
+
+
+# ============================================================================ the design objects
+@dataclass(frozen=True, eq=False)
+class AgentDesign(PersistentDesign):
+    """What agent i holds: its model, gains, sets, tightening data and initial variance window.
+
+    Attributes
+    ----------
+    A, B, Bw, W : ndarray
+        A_ii, B_{u,i}, B_{w,i} and W_i of (6.1).
+    K, S : ndarray
+        K_i of Assumption 2 (u = K x) and the terminal weight S_i of (6.26).
+    self_weight : float
+        c_ii of the bound (6.13): the coefficient of F_ii X~_i F_ii' (nu_i with Lemma 5's uniform weights).
+    neighbours : ndarray of int
+        N_i (indices), in the order of ``coupling_blocks``.
+    coupling_weights : ndarray
+        c_ij, j in N_i (nu_j with Lemma 5's uniform weights: the *source's* count).
+    coupling_blocks : list
+        sqrt(c_ij) A_ij, the scaled couplings of (6.13), one (n_i x n_j) list of rows per neighbour.
+    Xbar : ndarray
+        X_bar_i of (6.21).
+    Xtilde0 : ndarray, shape (N, n, n)
+        X~_0 .. X~_{N-1} of (6.13) from X~_0 = 0: the window an agent starts with.
+    state_rows, state_bounds, state_p, input_rows, input_bounds, input_p : ndarray
+        b_r, x_r^max, p_r^x and c_s, u_s^max, p_s^u of (6.2).
+    f_state, f_input : ndarray
+        f(p) of every row (gaussian or cantelli).
+    x_hat0 : ndarray
+        Half-widths a_i of the box X_hat_0^[i].
+    zeta : ndarray
+        Half-widths of the box Z^[i] of Assumption 3.
+    z_state, z_input : ndarray
+        h_Z(b_r) and h_{K Z}(c_s): what (6.22) subtracts from every row.
+    terminal_H, terminal_h : ndarray
+        X_F^[i] of (6.28).
+    """
+
+    name: str
+    index: int
+    N: int
+    tightening: str
+    A: np.ndarray
+    B: np.ndarray
+    Bw: np.ndarray
+    W: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    K: np.ndarray
+    S: np.ndarray
+    self_weight: float
+    neighbours: np.ndarray
+    coupling_weights: np.ndarray
+    coupling_blocks: list
+    Xbar: np.ndarray
+    Xtilde0: np.ndarray
+    state_rows: np.ndarray
+    state_bounds: np.ndarray
+    state_p: np.ndarray
+    input_rows: np.ndarray
+    input_bounds: np.ndarray
+    input_p: np.ndarray
+    f_state: np.ndarray
+    f_input: np.ndarray
+    x_hat0: np.ndarray
+    zeta: np.ndarray
+    z_state: np.ndarray
+    z_input: np.ndarray
+    terminal_H: np.ndarray
+    terminal_h: np.ndarray
+    influenced: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+
+    FORMAT = "stochmpc.AgentDesign/1"
+    SCALAR_FIELDS = ("name", "index", "N", "tightening", "self_weight", "coupling_blocks")
+    ROW_FIELDS = {"state_rows": "n", "input_rows": "m", "terminal_H": "n"}
+
+    @property
+    def F(self) -> np.ndarray:
+        """A_ii + B_i K_i."""
+        return self.A + self.B @ self.K
+
+    @property
+    def G(self) -> np.ndarray:
+        """B_{w,i} W_i B_{w,i}'."""
+        return self.Bw @ self.W @ self.Bw.T
+
+    def couplings(self) -> list[np.ndarray]:
+        """The scaled blocks sqrt(c_ij) A_ij, one per neighbour."""
+        return [np.asarray(c, dtype=float).reshape(self.n, -1) for c in self.coupling_blocks]
+
+    def next_bound(self, X_own: np.ndarray, X_neighbours: list[np.ndarray]) -> np.ndarray:
+        """One step of (6.13) (with the count of Lemma 5's proof): X~_i at t+1 from X~ at t."""
+        F = np.sqrt(self.self_weight) * self.F
+        out = F @ X_own @ F.T + self.G
+        for C, Xj in zip(self.couplings(), X_neighbours):
+            out += C @ Xj @ C.T
+        return 0.5 * (out + out.T)
+
+    def state_rhs(self, X: np.ndarray) -> np.ndarray:
+        """Right-hand sides of X_hat (6.22): x^max - f sqrt(b' X b) (6.15) - h_Z(b)."""
+        sd = np.sqrt(np.maximum(np.einsum("ri,ij,rj->r", self.state_rows, X, self.state_rows), 0.0))
+        return self.state_bounds - self.f_state * sd - self.z_state
+
+    def input_rhs(self, X: np.ndarray) -> np.ndarray:
+        """Right-hand sides of U_hat (6.22): u^max - f sqrt(c' K X K' c) (6.16) - h_{KZ}(c)."""
+        KX = self.K @ X @ self.K.T
+        sd = np.sqrt(np.maximum(np.einsum("ri,ij,rj->r", self.input_rows, KX, self.input_rows), 0.0))
+        return self.input_bounds - self.f_input * sd - self.z_input
+
+    @classmethod
+    def _fix_shapes(cls, kwargs: dict) -> None:
+        super()._fix_shapes(kwargs)
+        n = len(kwargs["A"])
+        kwargs["Xtilde0"] = np.asarray(kwargs["Xtilde0"]).reshape(-1, n, n)
+        for k in ("neighbours", "influenced"):
+            kwargs[k] = np.asarray(kwargs[k], dtype=int).reshape(-1)
+        kwargs["coupling_weights"] = np.asarray(kwargs["coupling_weights"], dtype=float).reshape(-1)
+        kwargs["coupling_blocks"] = [np.asarray(c, dtype=float).tolist() for c in kwargs["coupling_blocks"]]
+
+
+@dataclass(frozen=True, eq=False)
+class DPSMPCDesign:
+    """The Chapter 6 design of a whole network: one :class:`AgentDesign` per subsystem plus network-level facts.
+
+    Attributes
+    ----------
+    agents : tuple of AgentDesign
+    names : tuple of str
+    gain : str
+        How K was obtained: ``"lmi"`` or ``"lq"``.
+    variance_weights : str
+        The weights of the bound (6.13): ``"uniform"`` (Lemma 5) or ``"proportional"``.
+    nominal_set_scale : float
+        theta: X_hat_0^[i] = theta * s_i (§6.3 trade-off).
+    contraction : float
+        Spectral radius of the positive map of (6.13) (< 1: Assumption 4).
+    trace_Xss : float or None
+        tr X_ss of Theorem 3 (None when the network is too large for the collective Lyapunov equation).
+    design_seconds : float
+        Wall time of the design.
+    """
+
+    agents: tuple
+    names: tuple
+    N: int
+    gain: str
+    variance_weights: str
+    nominal_set_scale: float
+    contraction: float
+    trace_Xss: float | None
+    rho_closed_loop: float | None
+    design_seconds: float = 0.0
+    timings: dict = field(default_factory=dict)
+
+    FORMAT = "stochmpc.DPSMPCDesign/1"
+
+    @property
+    def M(self) -> int:
+        return len(self.agents)
+
+    def agent(self, name_or_index) -> AgentDesign:
+        i = self.names.index(name_or_index) if isinstance(name_or_index, str) else int(name_or_index)
+        return self.agents[i]
+
+    def theorem3(self) -> dict:
+        """Theorem 3: E||x_t||^2 -> tr X_ss (X_ss of the collective A + B K)."""
+        return {"trace_Xss": self.trace_Xss, "rho_A_plus_BK": self.rho_closed_loop}
+
+    def summary(self) -> str:
+        lines = [f"distributed p-SMPC design (Chapter 6): M = {self.M} agents, N = {self.N}, gain by {self.gain}, "
+                 f"{self.variance_weights} weights in (6.13)",
+                 f"  positive map of (6.13): spectral radius {self.contraction:.4f} (< 1: Assumption 4)",
+                 f"  X_hat_0 scale theta = {self.nominal_set_scale:.4g}"]
+        if self.trace_Xss is not None:
+            lines.append(f"  Theorem 3: tr X_ss = {self.trace_Xss:.4g}, rho(A + B K) = {self.rho_closed_loop:.4f}")
+        for a in self.agents[:8]:
+            lines.append(f"  {a.name}: K = {np.array2string(a.K, precision=3)}, c_ii = {a.self_weight:.3g}, "
+                         f"|N_i| = {len(a.neighbours)}, Z half-widths {np.array2string(a.zeta, precision=3)}, "
+                         f"X_F {a.terminal_H.shape[0]} half-spaces")
+        if self.M > 8:
+            lines.append(f"  ... and {self.M - 8} more agents")
+        return "\n".join(lines)
+
+    __str__ = summary
+
+    def to_dict(self) -> dict:
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "agents"}
+        out["names"] = list(self.names)
+        out["agents"] = [a.to_dict() for a in self.agents]
+        out["format"] = self.FORMAT
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict) -> DPSMPCDesign:
+        if data.get("format") != cls.FORMAT:
+            raise InputError("design", f"not a {cls.FORMAT} document")
+        kwargs = {f.name: data.get(f.name) for f in fields(cls)}
+        kwargs["agents"] = tuple(AgentDesign.from_dict(a) for a in data["agents"])
+        kwargs["names"] = tuple(data["names"])
+        kwargs["timings"] = dict(data.get("timings") or {})
+        return cls(**kwargs)
+
+    def save(self, path) -> None:
+        """Write JSON (no pickle)."""
+        Path(path).write_text(json.dumps(self.to_dict()))
+
+    @classmethod
+    def load(cls, path) -> DPSMPCDesign:
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+# ============================================================================ step 1: the decentralised gain
+def lemma5_weights(network: Network, F_blocks: list[np.ndarray], rule: str = "uniform") -> tuple[np.ndarray, dict]:
+    """Coefficients c of the block-diagonal bound: X~_i+ = sum_j c_ij F_ij X~_j F_ij' + G_i.
+
+    Lemma 5 rests on (sum_h a_h)' X (sum_h a_h) <= sum_h a_h' X a_h / alpha_h for alpha_h > 0 with
+    sum_h alpha_h <= 1 over the non-zero blocks F_hj of column j (weighted Cauchy-Schwarz); c_hj = 1/alpha_hj.
+
+    * ``"uniform"``: alpha = 1/nu_j, nu_j the number of non-zero blocks of column j, j included: Lemma 5 as
+      its proof (§6.4.1) has it (block (i, j) scaled by the *source's* count).
+    * ``"proportional"``: alpha_hj proportional to ||F_hj||_2, the minimiser of the scalar bound: weak couplings
+      get large coefficients on small blocks, the agent's own F_jj a coefficient close to 1.
+    * ``"printed"``: (6.13) as printed, block (i, j) scaled by nu_i = |{j : A_ji != 0}| (not a valid bound in
+      general; kept to test that claim).
+
+    Returns ``(c_self, c)``: c_self[i] = c_ii, c[(i, j)] = c_ij for j in N_i.
+    """
+    M = network.M
+    c_self = np.ones(M)
+    c = {}
+    if rule == "printed":
+        nu_col = np.array([len(network.influenced(i)) + (1 if np.any(network.agents[i].A) else 0) for i in range(M)])
+        nu_col = np.maximum(nu_col, 1)
+        for i in range(M):
+            c_self[i] = nu_col[i]
+            for j in network.neighbours(i):
+                c[(i, j)] = float(nu_col[i])
+        return c_self, c
+    for j in range(M):
+        members = [(j, np.linalg.norm(F_blocks[j], 2))] if np.any(F_blocks[j]) else []
+        members += [(h, np.linalg.norm(network.block(h, j), 2)) for h in network.influenced(j)]
+        if rule == "uniform":
+            alpha = {h: 1.0 / max(len(members), 1) for h, _ in members}
+        elif rule == "proportional":
+            total = sum(w for _, w in members)
+            alpha = {h: w / total for h, w in members}
+        else:
+            raise InputError("controller.variance_weights", f"must be one of {', '.join(WEIGHTS)}, got {rule!r}")
+        for h, a in alpha.items():
+            if h == j:
+                c_self[j] = 1.0 / a
+            else:
+                c[(h, j)] = 1.0 / a
+    return c_self, c
+
+
+def bound_step(network: Network, F_blocks: list[np.ndarray], weights, X: list[np.ndarray],
+               G: list[np.ndarray]) -> list[np.ndarray]:
+    """One step of the block-diagonal bound (6.13) for the whole network (offline, and the tests of Lemma 5)."""
+    c_self, c = weights[0], weights[1]
+    out = []
+    for i in range(network.M):
+        Y = c_self[i] * F_blocks[i] @ X[i] @ F_blocks[i].T + G[i]
+        for j in network.neighbours(i):
+            Aij = network.block(i, j)
+            Y = Y + c[(i, j)] * Aij @ X[j] @ Aij.T
+        out.append(0.5 * (Y + Y.T))
+    return out
+
+
+def _noise_blocks(network: Network) -> list[np.ndarray]:
+    return [a.Bw @ a.noise.cov @ a.Bw.T for a in network.agents]
+
+
+def _local_lq_gains(network: Network, Q, R) -> list[np.ndarray]:
+    out = []
+    for i, a in enumerate(network.agents):
+        try:
+            K, _ = lqr_gain(a.A, a.B, Q[i], R[i])
+        except (np.linalg.LinAlgError, ValueError):
+            raise InputError(f"network.agents[{i}].B", f"(A_ii, B_i) of agent {a.name!r} is not stabilisable") from None
+        out.append(K)
+    return out
+
+
+def lmi_gains(network: Network, Q, R, weights) -> list[np.ndarray]:
+    """Decentralised K = diag(K_i) from one LMI in the covariance form (after [12], with Lemma 5's scaling).
+
+    Variables Y_i > 0, L_i = K_i Y_i and Z_i; for every agent
+
+        [ Y_i - sum_{j in N_i} c_ij A_ij Y_j A_ij' - G_i - eps I    sqrt(c_ii) (A_ii Y_i + B_i L_i) ]
+        [ (.)'                                                      Y_i                             ] >= 0,
+
+        [ Z_i  R_i^1/2 L_i ;  (.)'  Y_i ] >= 0,
+
+    minimising sum_i tr(Q_i Y_i) + tr(Z_i). The first LMI says Y >= L(Y) + G + eps I for the positive
+    map L of (6.13); hence L contracts (Assumption 4, with X_bar <= Y), every sqrt(c_ii) F_ii is Schur
+    (so every A_ii + B_i K_i is, and (6.26) has a solution) and, by Lemma 5, F Y F' < Y (A + B K is Schur:
+    Assumption 2(ii)). The objective is the bound on the stationary E[x'Qx + u'Ru] of the error
+    feedback that the bound X~ implies, so the gain is chosen for the variance that tightens the constraints.
+    """
+    import cvxpy as cp
+
+    G = _noise_blocks(network)
+    scale = max(1e-12, max(float(np.abs(g).max()) for g in G))
+    Ys, Ls, Zs, cons = [], [], [], []
+    for a in network.agents:
+        Ys.append(cp.Variable((a.n, a.n), symmetric=True))
+        Ls.append(cp.Variable((a.m, a.n)))
+        Zs.append(cp.Variable((a.m, a.m), symmetric=True))
+    objective = 0
+    for i, a in enumerate(network.agents):
+        Y, L = Ys[i], Ls[i]
+        top = Y - G[i] - STRICT * scale * np.eye(a.n)
+        for j in network.neighbours(i):
+            Aij = network.block(i, j)
+            top = top - weights[1][(i, j)] * Aij @ Ys[j] @ Aij.T
+        off = np.sqrt(weights[0][i]) * (a.A @ Y + a.B @ L)
+        big = cp.bmat([[top, off], [off.T, Y]])
+        cons.append(0.5 * (big + big.T) >> 0)
+        Rh = sla.sqrtm(R[i]).real
+        small = cp.bmat([[Zs[i], Rh @ L], [(Rh @ L).T, Y]])
+        cons.append(0.5 * (small + small.T) >> 0)
+        objective = objective + cp.trace(Q[i] @ Y) + cp.trace(Zs[i])
+    prob = cp.Problem(cp.Minimize(objective / scale), cons)
+    try:
+        prob.solve(solver=cp.CLARABEL)
+    except cp.error.SolverError:
+        prob.solve(solver=cp.SCS, eps=1e-8, max_iters=20000)
+    if prob.status not in ("optimal", "optimal_inaccurate") or Ys[0].value is None:
+        raise InputError("controller.gain", f"the decentralised-gain LMI has no solution ({prob.status}): no "
+                         "decentralised K makes the variance bound (6.13) contract (Assumptions 2 and 4)")
+    return [np.linalg.solve(Ys[i].value.T, Ls[i].value.T).T for i in range(network.M)]
+
+
+def _positive_map_operator(network: Network, F_blocks, weights) -> sp.csr_matrix:
+    """The linear map X -> L(X) of (6.13) (coefficients ``weights``) on the stacked vec(X_i), as a sparse matrix."""
+    sizes = [a.n * a.n for a in network.agents]
+    off = np.concatenate([[0], np.cumsum(sizes)])
+    rows, cols, vals = [], [], []
+
+    def put(i, j, M):
+        blk = sp.coo_matrix(M)
+        rows.append(blk.row + off[i])
+        cols.append(blk.col + off[j])
+        vals.append(blk.data)
+
+    for i in range(network.M):
+        Fi = F_blocks[i]
+        put(i, i, weights[0][i] * np.kron(Fi, Fi))            # vec(F X F') = (F kron F) vec(X)
+        for j in network.neighbours(i):
+            Aij = network.block(i, j)
+            put(i, j, weights[1][(i, j)] * np.kron(Aij, Aij))
+    n = off[-1]
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+
+
+def _spectral_radius_positive(L: sp.csr_matrix) -> float:
+    """Spectral radius of a positive (cone-preserving) map, by power iteration from identity blocks' vec."""
+    n = L.shape[0]
+    if n <= 400:
+        return spectral_radius(L.toarray())
+    try:
+        vals = spla.eigs(L, k=1, which="LM", return_eigenvectors=False, maxiter=5000, tol=1e-10)
+        return float(np.abs(vals).max())
+    except spla.ArpackNoConvergence:  # pragma: no cover - fall back to the Gelfand formula
+        v = np.ones(n)
+        r = 0.0
+        for _ in range(2000):
+            w = L @ v
+            r = np.linalg.norm(w) / max(np.linalg.norm(v), 1e-300)
+            v = w / max(np.linalg.norm(w), 1e-300)
+        return float(r)
+
+
+def _check_gain(network: Network, K: list[np.ndarray], rule: str):
+    """(F blocks, weights, contraction, reason): reason is None when Assumptions 2 and 4 hold.
+
+    ``rule = "auto"`` takes Lemma 5's uniform weights when the bound contracts with them, the
+    proportional weights otherwise.
+    """
+    F = [a.A + a.B @ K[i] for i, a in enumerate(network.agents)]
+    for i, f in enumerate(F):
+        r = spectral_radius(f)
+        if r >= RHO_MAX:
+            return F, None, None, f"A_ii + B_i K_i of agent {network.agents[i].name!r} is not Schur (rho {r:.4g})"
+    rho = np.inf
+    weights = None
+    for candidate in (("uniform", "proportional") if rule == "auto" else (rule,)):
+        weights = lemma5_weights(network, F, candidate)
+        rho = _spectral_radius_positive(_positive_map_operator(network, F, weights))
+        if rho < RHO_MAX:
+            return F, (weights[0], weights[1], candidate), rho, None
+    return F, None, rho, (f"the variance bound (6.13) does not contract (spectral radius {rho:.4g} >= 1 with "
+                          f"{candidate} weights): Assumption 4 has no PSD solution X_bar")
+
+
+# ============================================================================ step 3: X_bar of (6.21)
+def solve_xbar(network: Network, F_blocks, weights, G) -> list[np.ndarray]:
+    """X_bar_i of (6.21): (I - L) vec(X_bar) = vec(G), one sparse solve (L contracts, so the solution is PSD)."""
+    Lop = _positive_map_operator(network, F_blocks, weights)
+    rhs = np.concatenate([g.reshape(-1) for g in G])
+    x = spla.spsolve((sp.identity(Lop.shape[0], format="csc") - Lop.tocsc()), rhs)
+    out, k = [], 0
+    for i, a in enumerate(network.agents):
+        X = x[k:k + a.n * a.n].reshape(a.n, a.n)
+        k += a.n * a.n
+        X = 0.5 * (X + X.T)
+        if np.linalg.eigvalsh(X).min() < -1e-9 * max(1.0, np.abs(X).max()):
+            raise InputError(f"network.agents[{i}].noise.cov", f"(6.21) has no PSD solution for agent {a.name!r}")
+        out.append(X)
+    return out
+
+
+# ============================================================================ step 4: boxes X_hat_0 and Z
+def _stationary_rows(a, K, Xbar, f_state, f_input):
+    """(6.24): right-hand sides of the stationary tightened rows of one agent."""
+    sb = np.array([c.b for c in a.constraints if c.kind == "state"])
+    srows = np.array([c.a for c in a.constraints if c.kind == "state"]).reshape(-1, a.n)
+    ib = np.array([c.b for c in a.constraints if c.kind == "input"])
+    irows = np.array([c.a for c in a.constraints if c.kind == "input"]).reshape(-1, a.m)
+    s_sd = np.sqrt(np.maximum(np.einsum("ri,ij,rj->r", srows, Xbar, srows), 0)) if len(sb) else np.zeros(0)
+    KX = K @ Xbar @ K.T
+    i_sd = np.sqrt(np.maximum(np.einsum("ri,ij,rj->r", irows, KX, irows), 0)) if len(ib) else np.zeros(0)
+    return srows, sb - f_state * s_sd, irows, ib - f_input * i_sd
+
+
+def _box_shape(srows: np.ndarray, beta: np.ndarray, n: int) -> np.ndarray:
+    """s: half-widths of a box inside {x : b_r' x <= beta_r} (|b_r|' s <= beta_r), each axis as wide as its rows allow."""
+    s = np.full(n, np.inf)
+    for r, b in zip(srows, beta):
+        w = np.abs(r)
+        for c in np.flatnonzero(w):
+            s[c] = min(s[c], max(b, 0.0) / w.sum())
+    finite = s[np.isfinite(s)]
+    fill = float(finite.max()) if finite.size else 1.0
+    return np.where(np.isfinite(s), s, fill)
+
+
+def rpi_boxes(network: Network, F_blocks, shapes: list[np.ndarray]) -> list[np.ndarray]:
+    """zeta_1: the smallest rectangular RPI box Z for X_hat_0 = boxes of half-widths ``shapes`` (Assumption 3).
+
+    For boxes the RPI condition of (6.19) row by row is |F_ii| zeta_i + sum_j |A_ij| (zeta_j + a_j) <= zeta_i,
+    linear in zeta; the LP minimises sum zeta over it (its optimum is the least fixed point). One sparse LP.
+    """
+    off = np.concatenate([[0], np.cumsum([a.n for a in network.agents])])
+    n = off[-1]
+    rows, cols, vals = [], [], []
+    c_rhs = np.zeros(n)
+    for i in range(network.M):
+        blk = np.abs(F_blocks[i]) - np.eye(network.agents[i].n)
+        r, c = np.nonzero(blk)
+        rows.append(r + off[i]), cols.append(c + off[i]), vals.append(blk[r, c])
+        for j in network.neighbours(i):
+            Aij = np.abs(network.block(i, j))
+            r, c = np.nonzero(Aij)
+            rows.append(r + off[i]), cols.append(c + off[j]), vals.append(Aij[r, c])
+            c_rhs[off[i]:off[i + 1]] -= Aij @ shapes[j]
+    A_ub = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    res = linprog(np.ones(n), A_ub=A_ub, b_ub=c_rhs, bounds=[(0, None)] * n, method="highs")
+    if res.status != 0:
+        raise InputError("network.couplings", "no rectangular RPI set Z exists for (6.19) (Assumption 3): the "
+                         "couplings are too strong for the decentralised gain (the element-wise |A + B K| does not "
+                         "contract)")
+    z = res.x
+    return [z[off[i]:off[i + 1]] for i in range(network.M)]
+
+
+# ============================================================================ the design
+def _per_agent(name: str, value, network: Network, dim: str, definite: bool) -> list[np.ndarray]:
+    if isinstance(value, (list, tuple)) and value and all(np.ndim(v) == 2 for v in value) and len(value) == network.M:
+        return [weight_matrix(f"{name}[{i}]", v, getattr(a, dim), definite=definite)
+                for i, (v, a) in enumerate(zip(value, network.agents))]
+    return [weight_matrix(name, value, getattr(a, dim), definite=definite) for a in network.agents]
+
+
+def design_dpsmpc(network: Network, Q=1.0, R=1.0, N: int = 10, *, tightening: str = "gaussian",
+                  gain: str = "auto", variance_weights: str = "auto", nominal_set_scale: float | None = None,
+                  xss_limit: int = 1200) -> DPSMPCDesign:
+    """Offline design of distributed p-SMPC (Chapter 6) for a network of coupled subsystems.
+
+    Parameters
+    ----------
+    network : Network
+    Q, R : weight or list of per-agent weights
+        Q_i >= 0, R_i > 0 of (6.25) (a number times identity, a diagonal list, a matrix, or one per agent).
+    N : int
+        Horizon.
+    tightening : {"gaussian", "cantelli"}
+        f(p) of (6.15)-(6.16): N^-1(1 - p) (Gaussian noise) or sqrt((1 - p)/p) (any law).
+    gain : {"auto", "lmi", "lq"}
+        K_i from the LMI (see :func:`lmi_gains`), the local LQ gains, or the LQ gains when they satisfy
+        every assumption and the LMI otherwise.
+    variance_weights : {"auto", "uniform", "proportional"}
+        Coefficients of the bound (6.13), see :func:`lemma5_weights`; ``auto``: Lemma 5's uniform count when
+        the bound contracts with it, the proportional weights otherwise.
+    nominal_set_scale : float, optional
+        theta of X_hat_0 = theta * s (§6.3 trade-off); default: the value maximising the usable nominal region.
+    xss_limit : int
+        Largest collective state dimension for which tr X_ss (Theorem 3) is computed.
+
+    Raises
+    ------
+    ValueError (InputError)
+        Naming the field: no decentralised stabilising gain, no PSD X_bar, no rectangular RPI set,
+        Assumption 5 failing (agent and constraint named), no terminal set.
+    """
+    t_start = time.perf_counter()
+    timings = {}
+    N = as_int("controller.horizon", N, minimum=1)
+    if tightening not in TIGHTENINGS:
+        raise InputError("controller.tightening", f"distributed p-SMPC tightens with a variance bound, so it takes "
+                         f"one of {', '.join(TIGHTENINGS)}, got {tightening!r}")
+    if variance_weights not in WEIGHTS:
+        raise InputError("controller.variance_weights", f"must be one of {', '.join(WEIGHTS)}, got {variance_weights!r}")
+    if gain not in GAINS:
+        raise InputError("controller.gain", f"must be one of {', '.join(GAINS)}, got {gain!r}")
+    Q = _per_agent("controller.Q", Q, network, "n", definite=True)
+    R = _per_agent("controller.R", R, network, "m", definite=True)
+    for i, a in enumerate(network.agents):
+        if not a.system.is_stabilisable():
+            raise InputError(f"network.agents[{i}].B", f"(A_ii, B_i) of agent {a.name!r} is not stabilisable")
+
+    # step 1-2: gain, Lemma 5 weights, contraction of (6.13)
+    t0 = time.perf_counter()
+    used = "lq"
+    reason = None
+    K = _local_lq_gains(network, Q, R)
+    if gain in ("auto", "lq"):
+        F, weights, rho, reason = _check_gain(network, K, variance_weights)
+        if reason is not None and gain == "lq":
+            raise InputError("controller.gain", f"the local LQ gains fail: {reason}; try gain = \"lmi\"")
+    if gain == "lmi" or reason is not None:
+        used = "lmi"
+        # the LMI needs the weights before K: those of the LQ gains' F (uniform ones depend on the pattern only)
+        F_lq = [a.A + a.B @ K[i] for i, a in enumerate(network.agents)]
+        last = None
+        for rule in (("uniform", "proportional") if variance_weights == "auto" else (variance_weights,)):
+            try:
+                K = lmi_gains(network, Q, R, lemma5_weights(network, F_lq, rule))
+            except InputError as err:
+                last = err
+                continue
+            F, weights, rho, reason = _check_gain(network, K, rule)
+            if reason is None:
+                break
+        else:
+            raise InputError("controller.gain", f"no decentralised stabilising gain makes the variance bound "
+                             f"contract: {reason or (last.what if last else '')}")
+    timings["gain_s"] = time.perf_counter() - t0
+
+    # step 3: X_bar (6.21) and the variance window X~_0 .. X~_{N-1} (6.13) from X~_0 = 0
+    t0 = time.perf_counter()
+    G = _noise_blocks(network)
+    Xbar = solve_xbar(network, F, weights, G)
+    window = [[np.zeros((a.n, a.n))] for a in network.agents]
+    for _ in range(N - 1):
+        nxt = bound_step(network, F, weights, [w[-1] for w in window], G)
+        for i in range(network.M):
+            window[i].append(nxt[i])
+    timings["variance_s"] = time.perf_counter() - t0
+
+    # step 4: boxes X_hat_0 = theta s and Z = theta zeta_1
+    t0 = time.perf_counter()
+    f_state, f_input, stationary, shapes = [], [], [], []
+    for i, a in enumerate(network.agents):
+        fs = np.array([f_factor(tightening, c.p) for c in a.constraints if c.kind == "state"])
+        fi = np.array([f_factor(tightening, c.p) for c in a.constraints if c.kind == "input"])
+        srows, sbeta, irows, ibeta = _stationary_rows(a, K[i], Xbar[i], fs, fi)
+        for r, b in enumerate(sbeta):
+            if b <= 0:
+                raise InputError(f"network.agents[{i}].constraints",
+                                 f"Assumption 5 fails for agent {a.name!r}: the stationary tightening (6.24a) of "
+                                 f"state constraint {_cname(a, 'state', r)} leaves no room (right-hand side {b:.4g})")
+        for r, b in enumerate(ibeta):
+            if b <= 0:
+                raise InputError(f"network.agents[{i}].constraints",
+                                 f"Assumption 5 fails for agent {a.name!r}: the stationary tightening (6.24b) of "
+                                 f"input constraint {_cname(a, 'input', r)} leaves no room (right-hand side {b:.4g})")
+        f_state.append(fs), f_input.append(fi)
+        stationary.append((srows, sbeta, irows, ibeta))
+        shapes.append(_box_shape(srows, sbeta, a.n))
+    zeta1 = rpi_boxes(network, F, shapes)
+    theta = _scale(network, K, shapes, zeta1, stationary) if nominal_set_scale is None else float(nominal_set_scale)
+    if not 0 < theta:
+        raise InputError("controller.nominal_set_scale", f"must be > 0, got {theta:g}")
+    timings["sets_s"] = time.perf_counter() - t0
+
+    # steps 5-6: (6.22) margins, Assumption 5, S_i (6.26), X_F (6.28)
+    t0 = time.perf_counter()
+    agents = []
+    for i, a in enumerate(network.agents):
+        srows, sbeta, irows, ibeta = stationary[i]
+        zeta = theta * zeta1[i]
+        xhat0 = theta * shapes[i]
+        z_state = np.abs(srows) @ zeta
+        z_input = np.abs(irows @ K[i]) @ zeta
+        for kind, beta, marg in (("state", sbeta, z_state), ("input", ibeta, z_input)):
+            for r in np.flatnonzero(beta - marg <= 0):
+                raise InputError(f"network.agents[{i}].constraints",
+                                 f"Assumption 5 fails for agent {a.name!r}: {kind} constraint {_cname(a, kind, r)} "
+                                 f"is exhausted by X_bar_inf (-) Z (right-hand side {beta[r] - marg[r]:.4g}); "
+                                 "lower controller.nominal_set_scale or the noise")
+        Ftil = np.sqrt(weights[0][i]) * F[i]
+        S = sla.solve_discrete_lyapunov(Ftil.T, Q[i] + K[i].T @ R[i] @ K[i])   # least S of (6.26)
+        S = 0.5 * (S + S.T)
+        box = Polytope.box(-xhat0, xhat0)
+        H = np.vstack([srows, irows @ K[i], box.H])
+        h = np.concatenate([sbeta - z_state, ibeta - z_input, box.h])
+        try:
+            XF = maximal_positive_invariant(F[i], Polytope(H, h))      # (6.28)
+        except EmptyTerminalSet as err:
+            raise InputError(f"network.agents[{i}].constraints", f"agent {a.name!r}: no terminal set (6.28): "
+                             f"{err.what}") from None
+        neigh = network.neighbours(i)
+        agents.append(AgentDesign(
+            name=a.name, index=i, N=N, tightening=tightening, A=a.A, B=a.B, Bw=a.Bw, W=a.noise.cov, Q=Q[i], R=R[i],
+            K=K[i], S=S, self_weight=float(weights[0][i]), neighbours=np.array(neigh, dtype=int),
+            coupling_weights=np.array([weights[1][(i, j)] for j in neigh], dtype=float),
+            coupling_blocks=[(np.sqrt(weights[1][(i, j)]) * network.block(i, j)).tolist() for j in neigh],
+            Xbar=Xbar[i], Xtilde0=np.array(window[i]),
+            state_rows=srows, state_bounds=np.array([c.b for c in a.constraints if c.kind == "state"]),
+            state_p=np.array([c.p for c in a.constraints if c.kind == "state"]),
+            input_rows=irows, input_bounds=np.array([c.b for c in a.constraints if c.kind == "input"]),
+            input_p=np.array([c.p for c in a.constraints if c.kind == "input"]),
+            f_state=f_state[i], f_input=f_input[i], x_hat0=xhat0, zeta=zeta, z_state=z_state, z_input=z_input,
+            terminal_H=XF.H, terminal_h=XF.h, influenced=np.array(network.influenced(i), dtype=int)))
+    timings["terminal_s"] = time.perf_counter() - t0
+
+    # step 7: Theorem 3
+    t0 = time.perf_counter()
+    trace, rho_cl = _theorem3(network, K, G, xss_limit)
+    timings["theorem3_s"] = time.perf_counter() - t0
+    return DPSMPCDesign(agents=tuple(agents), names=tuple(network.names), N=N, gain=used,
+                        variance_weights=weights[2], nominal_set_scale=theta,
+                        contraction=float(rho), trace_Xss=trace, rho_closed_loop=rho_cl,
+                        design_seconds=time.perf_counter() - t_start, timings=timings)
+
+
+def _cname(a, kind: str, r: int) -> str:
+    cons = [c for c in a.constraints if c.kind == kind]
+    return f"{r} ({cons[r].name})"
+
+
+def _scale(network, K, shapes, zeta1, stationary) -> float:
+    """theta maximising min over agents and rows of the relative room left in X_hat_0 cap (X_bar_inf (-) Z).
+
+    Relative to the box s_i, X_hat_0 has width theta; a state row r keeps (beta_r - theta h_Z1(b_r)) /
+    (|b_r|' s_i); the first grows and the second falls with theta, so the best theta is where the smallest
+    of them meet. Input rows are kept at least half free of the K Z margin.
+    """
+    lo, hi = 0.0, np.inf
+    for i, _a in enumerate(network.agents):
+        srows, sbeta, irows, ibeta = stationary[i]
+        for r, b in zip(srows, sbeta):
+            base, slope = np.abs(r) @ shapes[i], np.abs(r) @ zeta1[i]
+            if base > 0:
+                hi = min(hi, b / (base + slope))     # theta = (b - theta slope) / base
+        for r, b in zip(irows, ibeta):
+            slope = np.abs(r @ K[i]) @ zeta1[i]
+            if slope > 0:
+                hi = min(hi, 0.5 * b / slope)
+    return float(hi if np.isfinite(hi) else 1.0) if hi > lo else 1.0
+
+
+def _theorem3(network: Network, K, G, limit: int):
+    """tr X_ss of Theorem 3 and rho(A + B K); X_ss from the collective Lyapunov equation (dense, up to ``limit`` states)."""
+    n = int(network.offsets("n")[-1])
+    A = network.collective_A(sparse=True)
+    B = network.collective_B(sparse=True)
+    Kc = sp.block_diag([sp.coo_matrix(k) for k in K], format="csr")
+    F = (A + B @ Kc).tocsr()
+    if n > limit:
+        return None, None
+    Fd = F.toarray()
+    Xss = sla.solve_discrete_lyapunov(Fd, sla.block_diag(*G))
+    return float(np.trace(Xss)), spectral_radius(Fd)

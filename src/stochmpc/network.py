@@ -1,0 +1,258 @@
+"""Networks of dynamically coupled subsystems (thesis Part II, (6.1)-(6.3)).
+
+Subsystem i evolves as x+_i = A_ii x_i + B_i u_i + sum_{j in N_i} A_ij x_j + Bw_i w_i (6.1), with its
+own noise law and local chance constraints (6.2). ``N_i`` (the *dynamic neighbours* of i) are the j
+with A_ij != 0: the states that enter i's dynamics. The collective system (6.3) stacks the states,
+inputs and noises; its matrices are built here once and used by the centralised baseline and by
+the simulator of the physical network. Controllers never see it (see :mod:`stochmpc.sim.network`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+
+from ._checks import InputError, as_matrix
+from .constraints import ChanceConstraint
+from .model import LinearSystem
+from .noise import NoiseModel
+
+
+@dataclass(frozen=True, eq=False)
+class Subsystem:
+    """One agent's plant: A_ii, B_i, Bw_i of (6.1), its noise law W_i and its local chance constraints (6.2).
+
+    Parameters
+    ----------
+    name : str
+        Agent name, unique in its network.
+    A, B : array_like
+        A_ii (n_i x n_i) and B_{u,i} (n_i x m_i).
+    noise : NoiseModel
+        The law of w_i (dimension = columns of ``Bw``).
+    constraints : sequence of ChanceConstraint
+        Local state and input chance constraints on x_i, u_i.
+    Bw : array_like, optional
+        B_{w,i}; identity by default.
+    """
+
+    name: str
+    A: np.ndarray
+    B: np.ndarray
+    noise: NoiseModel
+    constraints: tuple[ChanceConstraint, ...] = ()
+    Bw: np.ndarray | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise InputError("name", "must be a non-empty string")
+        system = LinearSystem(self.A, self.B, self.Bw)   # validates shapes
+        for k in ("A", "B", "Bw"):
+            object.__setattr__(self, k, getattr(system, k))
+        if self.noise.dim != system.nw:
+            raise InputError("noise.cov", f"must be {system.nw}x{system.nw} (columns of Bw), is "
+                             f"{self.noise.dim}x{self.noise.dim}")
+        cons = tuple(self.constraints)
+        for i, c in enumerate(cons):
+            if c.kind == "output":
+                raise InputError(f"constraints[{i}].kind", "a subsystem takes state and input constraints")
+            size = system.n if c.kind == "state" else system.m
+            if c.a.size != size:
+                raise InputError(f"constraints[{i}].a", f"must have {size} entries for a {c.kind} constraint, "
+                                 f"has {c.a.size}")
+        object.__setattr__(self, "constraints", cons)
+
+    @property
+    def system(self) -> LinearSystem:
+        """The decoupled local model (A_ii, B_i, Bw_i): the nominal dynamics (6.5)."""
+        return LinearSystem(self.A, self.B, self.Bw)
+
+    @property
+    def n(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def nw(self) -> int:
+        return self.Bw.shape[1]
+
+
+@dataclass(frozen=True, eq=False)
+class Coupling:
+    """A_ij: how the state of ``source`` (j) enters the dynamics of ``target`` (i)."""
+
+    target: str
+    source: str
+    A: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Network:
+    """M subsystems and their dynamic couplings; the collective system (6.3) on demand.
+
+    Parameters
+    ----------
+    agents : sequence of Subsystem
+    couplings : sequence of Coupling
+        At most one per (target, source) pair, target != source, both names of ``agents``.
+    """
+
+    agents: tuple[Subsystem, ...]
+    couplings: tuple[Coupling, ...] = ()
+    _index: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self):
+        agents = tuple(self.agents)
+        if not agents:
+            raise InputError("agents", "a network needs at least one agent")
+        index = {}
+        for k, a in enumerate(agents):
+            if a.name in index:
+                raise InputError(f"agents[{k}].name", f"duplicate agent name {a.name!r}")
+            index[a.name] = k
+        seen = set()
+        checked = []
+        for k, c in enumerate(self.couplings):
+            for key, name in (("to", c.target), ("from", c.source)):
+                if name not in index:
+                    raise InputError(f"couplings[{k}].{key}", f"unknown agent {name!r}; agents: {', '.join(index)}")
+            if c.target == c.source:
+                raise InputError(f"couplings[{k}].from", "a coupling joins two different agents (A_ii is the "
+                                 "agent's own A)")
+            if (c.target, c.source) in seen:
+                raise InputError(f"couplings[{k}]", f"a second coupling from {c.source!r} to {c.target!r}")
+            seen.add((c.target, c.source))
+            ti, si = agents[index[c.target]], agents[index[c.source]]
+            Aij = as_matrix(f"couplings[{k}].A", c.A, ti.n, si.n)
+            Aij.setflags(write=False)
+            if np.any(Aij):   # an all-zero block is no coupling (N_i is defined by A_ij != 0)
+                checked.append(Coupling(c.target, c.source, Aij))
+        object.__setattr__(self, "agents", agents)
+        object.__setattr__(self, "couplings", tuple(checked))
+        object.__setattr__(self, "_index", index)
+
+    # ------------------------------------------------------------------ structure
+    @property
+    def M(self) -> int:
+        """Number of subsystems."""
+        return len(self.agents)
+
+    @property
+    def names(self) -> list[str]:
+        return [a.name for a in self.agents]
+
+    def index(self, name: str) -> int:
+        return self._index[name]
+
+    def neighbours(self, i: int) -> list[int]:
+        """N_i = {j : A_ij != 0}: the agents whose states enter agent i's dynamics (6.1)."""
+        return sorted(self._index[c.source] for c in self.couplings if self._index[c.target] == i)
+
+    def influenced(self, j: int) -> list[int]:
+        """{i : A_ij != 0}: the agents whose dynamics agent j's state enters (j's out-neighbours)."""
+        return sorted(self._index[c.target] for c in self.couplings if self._index[c.source] == j)
+
+    def block(self, i: int, j: int) -> np.ndarray:
+        """A_ij (A_ii on the diagonal; zeros where there is no coupling)."""
+        if i == j:
+            return self.agents[i].A
+        for c in self.couplings:
+            if self._index[c.target] == i and self._index[c.source] == j:
+                return c.A
+        return np.zeros((self.agents[i].n, self.agents[j].n))
+
+    def offsets(self, dim: str = "n") -> np.ndarray:
+        """Start of each agent's block in the collective state (``n``), input (``m``) or noise (``nw``) vector."""
+        sizes = [getattr(a, dim) for a in self.agents]
+        return np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+
+    # ------------------------------------------------------------------ the collective system (6.3)
+    def collective_A(self, sparse: bool = False):
+        """The collective A of (6.3), dense or as a CSR matrix."""
+        off = self.offsets("n")
+        blocks = [sp.coo_matrix(a.A) for a in self.agents]
+        A = sp.block_diag(blocks, format="lil")
+        for c in self.couplings:
+            i, j = self._index[c.target], self._index[c.source]
+            A[off[i]:off[i + 1], off[j]:off[j + 1]] = c.A
+        A = A.tocsr()
+        return A if sparse else A.toarray()
+
+    def collective_B(self, sparse: bool = False):
+        B = sp.block_diag([sp.coo_matrix(a.B) for a in self.agents], format="csr")
+        return B if sparse else B.toarray()
+
+    def collective_Bw(self, sparse: bool = False):
+        Bw = sp.block_diag([sp.coo_matrix(a.Bw) for a in self.agents], format="csr")
+        return Bw if sparse else Bw.toarray()
+
+    def collective_system(self) -> LinearSystem:
+        """(6.3) as a :class:`LinearSystem` (the centralised baseline's plant)."""
+        return LinearSystem(self.collective_A(), self.collective_B(), self.collective_Bw())
+
+    def collective_noise(self) -> BlockNoise:
+        """w = (w_1, ..., w_M) with independent blocks, W = diag(W_1, ..., W_M)."""
+        return BlockNoise([a.noise for a in self.agents])
+
+    def collective_constraints(self) -> tuple[list[ChanceConstraint], list[int]]:
+        """Every local constraint embedded in the collective state/input, and the agent each came from."""
+        offn, offm = self.offsets("n"), self.offsets("m")
+        out, owner = [], []
+        for i, a in enumerate(self.agents):
+            for c in a.constraints:
+                size, off = (offn[-1], offn[i]) if c.kind == "state" else (offm[-1], offm[i])
+                v = np.zeros(size)
+                v[off:off + c.a.size] = c.a
+                out.append(ChanceConstraint(c.kind, v, c.b, c.p, f"{a.name}: {c.name}"))
+                owner.append(i)
+        return out, owner
+
+    def split(self, x: np.ndarray, dim: str = "n") -> list[np.ndarray]:
+        """A collective vector cut into the agents' blocks."""
+        off = self.offsets(dim)
+        return [x[off[i]:off[i + 1]] for i in range(self.M)]
+
+
+class BlockNoise(NoiseModel):
+    """Independent noise blocks w = (w_1, ..., w_M), each with its own law (the collective w of (6.3)).
+
+    Draws take the blocks in order from one generator, so a network and its collective system see
+    the same numbers from the same seed.
+    """
+
+    kind = "block"
+
+    def __init__(self, parts):
+        self.parts = list(parts)
+        self.cov = sla.block_diag(*[p.cov for p in self.parts])
+        self._cuts = np.cumsum([0] + [p.dim for p in self.parts])
+
+    @property
+    def bound(self) -> float:
+        return float(max(p.bound for p in self.parts))
+
+    def sample(self, rng, size):
+        return np.hstack([p.sample(rng, size) for p in self.parts])
+
+    def projection_terms(self, a):
+        out = []
+        for k, p in enumerate(self.parts):
+            seg = a[self._cuts[k]:self._cuts[k + 1]]
+            if np.any(seg):
+                out += p.projection_terms(seg)
+        return out
+
+    def component_bounds(self):
+        return np.concatenate([p.component_bounds() for p in self.parts])
+
+    def scaled(self, factor):
+        return BlockNoise([p.scaled(factor) for p in self.parts])
+
+    def to_dict(self):
+        return {"distribution": "block", "parts": [p.to_dict() for p in self.parts]}

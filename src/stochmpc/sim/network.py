@@ -1,0 +1,212 @@
+"""The closed loop of a network of agents: the physical plant (6.3), message routing, and agent runtimes.
+
+The simulator is the only place that holds the collective state. Each step it hands agent i its own
+measured state x_t^[i] and the messages addressed to it at the previous step, and nothing else; the
+:class:`Router` delivers a message only along an edge of the neighbour graph (j -> i when A_ij != 0),
+so the information pattern of Chapter 6 is enforced here rather than promised by the agents.
+
+Agents run in-process, or each as its own Dask actor (:class:`DaskAgents`); the numbers are the same.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from .._checks import InputError
+from ..constraints import ChanceConstraint
+from ..network import BlockNoise, Network
+from .closed_loop import VIOLATION_TOL, RunRecord
+
+
+class Router:
+    """Delivers messages along the neighbour graph only.
+
+    Parameters
+    ----------
+    allowed : sequence of sets
+        ``allowed[j]``: the agents j may send to (those whose dynamics j's state enters).
+    """
+
+    def __init__(self, allowed):
+        self.allowed = [frozenset(int(h) for h in a) for a in allowed]
+        self.messages = 0
+        self.floats = 0
+
+    def route(self, outboxes) -> list[list]:
+        """Inboxes of the next step from this step's outboxes (refusing any message off the graph)."""
+        inboxes = [[] for _ in self.allowed]
+        for j, out in enumerate(outboxes):
+            for msg in out:
+                if msg.sender != j:
+                    raise InputError("outbox", f"agent {j} sent a message signed by agent {msg.sender}")
+                if msg.receiver not in self.allowed[j]:
+                    raise InputError("outbox", f"agent {j} may not send to agent {msg.receiver}: not an edge of the "
+                                     "neighbour graph")
+                inboxes[msg.receiver].append(msg)
+                self.messages += 1
+                self.floats += len(msg.values)
+        return inboxes
+
+
+class InProcessAgents:
+    """Agents as plain objects in this process."""
+
+    def __init__(self, factories):
+        self.agents = [f() for f in factories]
+
+    def reset(self):
+        for a in self.agents:
+            a.reset()
+
+    def initial_outboxes(self):
+        return [a.initial_outbox() for a in self.agents]
+
+    def step_all(self, xs, inboxes):
+        clock = time.perf_counter
+        out = []
+        for a, x, inbox in zip(self.agents, xs, inboxes):
+            t0 = clock()
+            u, outbox = a.step(x, inbox)
+            dt = clock() - t0
+            i = a.info
+            out.append((u, outbox, (i.strategy, i.fallback, i.infeasible, i.cost), dt))
+        return out
+
+    def close(self):
+        pass
+
+
+class DaskAgents:
+    """Every agent as its own Dask actor (``--agents-on-dask``); a step calls all of them, then waits."""
+
+    def __init__(self, factories, client):
+        futures = [client.submit(_make_agent, f, actor=True, pure=False) for f in factories]
+        self.agents = [f.result() for f in futures]
+        self.client = client
+
+    def reset(self):
+        for f in [a.reset() for a in self.agents]:
+            f.result()
+
+    def initial_outboxes(self):
+        futs = [a.initial_outbox() for a in self.agents]
+        return [f.result() for f in futs]
+
+    def step_all(self, xs, inboxes):
+        futs = [a.step_record(x, inbox) for a, x, inbox in zip(self.agents, xs, inboxes)]
+        return [f.result() for f in futs]
+
+    def close(self):
+        self.agents = []
+
+
+def _make_agent(factory):
+    return factory()
+
+
+@dataclass(frozen=True, eq=False)
+class NetworkScenario:
+    """A network closed loop: plant, agents, constraints and horizon; picklable (without ``actors``).
+
+    ``agent_factories[i]()`` builds agent i; ``constraints`` are the agents' local constraints, in agent
+    order, ``constraint_owner[k]`` the agent of constraint k.
+    """
+
+    network: Network
+    agent_factories: tuple
+    x0: np.ndarray
+    steps: int
+    Q: np.ndarray
+    R: np.ndarray
+    constraints: tuple[ChanceConstraint, ...]
+    constraint_owner: tuple[int, ...]
+    constraints_from: int = 0
+    noise: BlockNoise | None = None
+    actors: object = field(default=None, repr=False)      # a Dask client: agents as actors (in-process MC only)
+    measurement_noise: object = None
+    preview: object = None
+
+    def run(self, seed: np.random.SeedSequence, keep_trajectory: bool = False) -> RunRecord:
+        return simulate_network(self, seed, keep_trajectory)
+
+    def constraint_matrices(self):
+        """(C_x, C_u, b): the scalar constraints as sparse rows on the collective x and u (built once)."""
+        cached = self.__dict__.get("_rows")
+        if cached is None:
+            offn, offm = self.network.offsets("n"), self.network.offsets("m")
+            n, m = int(offn[-1]), int(offm[-1])
+            rx, cx, vx, ru, cu, vu = [], [], [], [], [], []
+            for k, (c, i) in enumerate(zip(self.constraints, self.constraint_owner)):
+                nz = np.flatnonzero(c.a)     # local rows, placed at the owner's block
+                state = c.kind == "state"
+                (rx if state else ru).extend([k] * nz.size)
+                (cx if state else cu).extend((nz + (offn[i] if state else offm[i])).tolist())
+                (vx if state else vu).extend(c.a[nz].tolist())
+            K = len(self.constraints)
+            cached = (sp.csr_matrix((vx, (rx, cx)), shape=(K, n)), sp.csr_matrix((vu, (ru, cu)), shape=(K, m)),
+                      np.array([c.b for c in self.constraints]))
+            object.__setattr__(self, "_rows", cached)
+        return cached
+
+
+def simulate_network(sc: NetworkScenario, seed: np.random.SeedSequence, keep_trajectory: bool = False) -> RunRecord:
+    """One closed loop of the network: the same noise draws as the centralised run of the same seed."""
+    net = sc.network
+    rng = np.random.default_rng(seed)
+    noise = sc.noise if sc.noise is not None else net.collective_noise()
+    w = noise.sample(rng, sc.steps)              # collective w, drawn as the centralised Scenario draws it
+    A, B, Bw = net.collective_A(sparse=True), net.collective_B(sparse=True), net.collective_Bw(sparse=True)
+    offn, offm = net.offsets("n"), net.offsets("m")
+    allowed = [net.influenced(j) for j in range(net.M)]
+    router = Router(allowed)
+    runtime = DaskAgents(sc.agent_factories, sc.actors) if sc.actors is not None else InProcessAgents(sc.agent_factories)
+    try:
+        inboxes = Router(allowed).route(runtime.initial_outboxes())    # 'step -1': the initial windows
+        n, m, M = offn[-1], offm[-1], net.M
+        x = np.zeros((sc.steps + 1, n))
+        u = np.zeros((sc.steps, m))
+        x[0] = sc.x0
+        net_times = np.zeros(sc.steps)
+        agent_times = np.zeros((sc.steps, M))
+        counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0, "softened": 0}
+        clock = time.perf_counter
+        for t in range(sc.steps):
+            t0 = clock()
+            xs = [x[t, offn[i]:offn[i + 1]] for i in range(M)]
+            results = runtime.step_all(xs, inboxes)
+            outboxes = []
+            for i, (ui, outbox, info, dt) in enumerate(results):
+                u[t, offm[i]:offm[i + 1]] = ui
+                outboxes.append(outbox)
+                agent_times[t, i] = dt
+                strategy, fallback, infeasible, _ = info
+                if strategy in counts:
+                    counts[strategy] += 1
+                counts["fallback"] += bool(fallback)
+                counts["infeasible"] += bool(infeasible)
+            inboxes = router.route(outboxes)
+            net_times[t] = clock() - t0
+            x[t + 1] = A @ x[t] + B @ u[t] + Bw @ w[t]          # (6.3): the physical network
+    finally:
+        runtime.close()
+    viol = _violations(sc, x[:-1], u)
+    cost = float(np.sum((x[:-1] @ sc.Q) * x[:-1]) + np.sum((u @ sc.R) * u))
+    half = sc.steps // 2
+    mss = float(np.mean(np.sum(x[half:sc.steps] ** 2, axis=1)))
+    rec = RunRecord(viol, counts, net_times, cost, float(np.abs(u).sum()), mss,
+                    x if keep_trajectory else None, u if keep_trajectory else None)
+    rec.agent_step_times = agent_times.ravel()
+    rec.messages = router.messages
+    rec.message_floats = router.floats
+    return rec
+
+
+def _violations(sc: NetworkScenario, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(constraints, steps) flags, from two sparse products (one row per scalar constraint)."""
+    Cx, Cu, b = sc.constraint_matrices()
+    vals = Cx @ x.T + Cu @ u.T
+    return vals > (b + VIOLATION_TOL * np.maximum(1.0, np.abs(b)))[:, None]
