@@ -281,7 +281,8 @@ def _stats(t: np.ndarray) -> dict:
     return {"median_ms": float(np.median(t) * 1e3), "p95_ms": float(np.percentile(t, 95) * 1e3), "samples": int(t.size)}
 
 
-def run_bench(json_path=None, quick: bool = False, parts=("latency", "peers", "memory", "throughput", "scaling"),
+def run_bench(json_path=None, quick: bool = False,
+              parts=("latency", "peers", "memory", "throughput", "scaling", "scaling-network"),
               out=print) -> dict:
     """Measure and print; write JSON to ``json_path`` if given.
 
@@ -371,8 +372,19 @@ def run_bench(json_path=None, quick: bool = False, parts=("latency", "peers", "m
         for axis, methods in scaling.items():
             for method, res in methods.items():
                 print(f"scaling exponent of {method:12s} in {axis}: {res['exponent']:.2f}")
+    network = None
+    if "scaling-network" in parts:
+        from .experiments.chapter6 import network_scaling
+
+        network = network_scaling(quick=quick)
+        for M, d, a, n in zip(network["M"], network["design_s"], network["agent_step_ms"], network["network_step_ms"]):
+            print(f"dpsmpc chain M = {M:5d}: design {d:7.2f} s, agent step {1e3 * a:7.1f} us, network step {n:8.2f} ms")
+        for M, d, st in zip(network["central"]["M"], network["central"]["design_s"], network["central"]["step_ms"]):
+            print(f"psmpc-fixed (centralised) M = {M:5d}: design {d:7.2f} s, step {1e3 * st:7.1f} us")
+        print(f"dpsmpc slopes in M: design {network['design_s_slope']:.2f}, agent step {network['agent_step_ms_slope']:.2f}")
     doc = {"machine": platform.machine(), "python": platform.python_version(), "entries": entries,
-           "peers": peers, "memory": memory, "throughput": throughput, "scaling": scaling}
+           "peers": peers, "memory": memory, "throughput": throughput, "scaling": scaling,
+           "scaling_network": network}
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(doc, indent=2))

@@ -674,7 +674,7 @@ def design_dpsmpc(network: Network, Q=1.0, R=1.0, N: int = 10, *, tightening: st
         H = np.vstack([srows, irows @ K[i], box.H])
         h = np.concatenate([sbeta - z_state, ibeta - z_input, box.h])
         try:
-            XF = maximal_positive_invariant(F[i], Polytope(H, h))      # (6.28)
+            XF = terminal_set(F[i], H, h)      # (6.28)
         except EmptyTerminalSet as err:
             raise InputError(f"network.agents[{i}].constraints", f"agent {a.name!r}: no terminal set (6.28): "
                              f"{err.what}") from None
@@ -701,6 +701,35 @@ def design_dpsmpc(network: Network, Q=1.0, R=1.0, N: int = 10, *, tightening: st
                         variance_weights=weights[2], nominal_set_scale=theta,
                         contraction=float(rho), trace_Xss=trace, rho_closed_loop=rho_cl,
                         design_seconds=time.perf_counter() - t_start, timings=timings)
+
+
+def terminal_set(F: np.ndarray, H: np.ndarray, h: np.ndarray, max_iter: int = 500) -> Polytope:
+    """The maximal positively invariant set of x+ = F x inside {H x <= h} (Gilbert and Tan), for (6.28).
+
+    For small n the rows of the next k are tested for implication on the vertices of the current set
+    (one Qhull call per iteration, exact for a bounded polytope); otherwise by LPs
+    (:func:`~stochmpc.sets.maximal_positive_invariant`). The same set either way.
+    """
+    n = F.shape[0]
+    if n > 4 or np.any(h <= 0):
+        return maximal_positive_invariant(F, Polytope(H, h))
+    from scipy.spatial import HalfspaceIntersection
+
+    rows, rhs = H.copy(), h.copy()
+    M = F.copy()
+    for _ in range(max_iter):
+        if n == 1:
+            lo = -np.min(rhs[rows[:, 0] < 0] / -rows[rows[:, 0] < 0, 0]) if np.any(rows[:, 0] < 0) else -np.inf
+            hi = np.min(rhs[rows[:, 0] > 0] / rows[rows[:, 0] > 0, 0]) if np.any(rows[:, 0] > 0) else np.inf
+            V = np.array([[lo], [hi]])
+        else:
+            V = HalfspaceIntersection(np.hstack([rows, -rhs[:, None]]), np.zeros(n)).intersections
+        new = H @ M
+        if np.all(V @ new.T <= h + 1e-9 * np.maximum(1.0, np.abs(h))):
+            return Polytope.from_vertices(V) if n > 1 else Polytope(np.array([[1.0], [-1.0]]), np.array([hi, -lo]))
+        rows, rhs = np.vstack([rows, new]), np.concatenate([rhs, h])
+        M = F @ M
+    raise InputError("terminal_set", f"not finitely determined within {max_iter} steps")
 
 
 def _cname(a, kind: str, r: int) -> str:
