@@ -94,11 +94,11 @@ def _progress_wanted(args) -> bool:
 
 
 def _cmd_cases(args) -> None:
-    from .cases import BUILTIN, builtin_case
+    from .cases import BUILTIN, builtin_table
 
-    for name in BUILTIN:
-        c = builtin_case(name)
-        print(f"{name:20s} §{c.section:8s} {c.description}")
+    for name in BUILTIN:          # the tables' own words: no need to build a 1024-agent network to list it
+        t = builtin_table(name)
+        print(f"{name:20s} §{str(t.get('section', '')):10s} {t.get('description', '')}")
 
 
 def _cmd_methods(args) -> None:

@@ -12,8 +12,8 @@ BUILTIN = ("double-integrator", "academic", "four-room", "building", "of-double-
            "four-tank-unit-noise", "tank-chain-64", "tank-grid-1024")
 
 
-def builtin_case(name: str) -> Case:
-    """One of the thesis' cases by name."""
+def builtin_table(name: str) -> dict:
+    """The parsed TOML of a built-in case (not yet validated)."""
     if name not in BUILTIN:
         raise InputError("case", f"unknown case {name!r}; built-in cases: {', '.join(BUILTIN)} (or a .toml path)")
     text = resources.files(__package__).joinpath("builtin", f"{name}.toml").read_text()
@@ -23,7 +23,12 @@ def builtin_case(name: str) -> Case:
         import tomllib
     else:  # pragma: no cover
         import tomli as tomllib
-    return case_from_dict(tomllib.loads(text), default_name=name)
+    return tomllib.loads(text)
+
+
+def builtin_case(name: str) -> Case:
+    """One of the thesis' cases by name."""
+    return case_from_dict(builtin_table(name), default_name=name)
 
 
 def resolve_case(name_or_path: str) -> Case:
@@ -37,4 +42,4 @@ def resolve_case(name_or_path: str) -> Case:
 
 
 __all__ = ["Case", "ControllerSpec", "SimulationSpec", "case_from_dict", "load_case_file", "builtin_case",
-           "resolve_case", "BUILTIN", "METHODS", "Method", "get_method"]
+           "resolve_case", "builtin_table", "BUILTIN", "METHODS", "Method", "get_method"]
