@@ -136,6 +136,16 @@ class Network:
         object.__setattr__(self, "agents", agents)
         object.__setattr__(self, "couplings", tuple(checked))
         object.__setattr__(self, "_index", index)
+        # adjacency, built once: the design asks for neighbours and blocks O(M) times
+        blocks = {(index[c.target], index[c.source]): c.A for c in checked}
+        into = [[] for _ in agents]
+        out = [[] for _ in agents]
+        for (i, j) in blocks:
+            into[i].append(j)
+            out[j].append(i)
+        object.__setattr__(self, "_blocks", blocks)
+        object.__setattr__(self, "_into", [sorted(v) for v in into])
+        object.__setattr__(self, "_out", [sorted(v) for v in out])
 
     # ------------------------------------------------------------------ structure
     @property
@@ -152,20 +162,18 @@ class Network:
 
     def neighbours(self, i: int) -> list[int]:
         """N_i = {j : A_ij != 0}: the agents whose states enter agent i's dynamics (6.1)."""
-        return sorted(self._index[c.source] for c in self.couplings if self._index[c.target] == i)
+        return list(self._into[i])
 
     def influenced(self, j: int) -> list[int]:
         """{i : A_ij != 0}: the agents whose dynamics agent j's state enters (j's out-neighbours)."""
-        return sorted(self._index[c.target] for c in self.couplings if self._index[c.source] == j)
+        return list(self._out[j])
 
     def block(self, i: int, j: int) -> np.ndarray:
         """A_ij (A_ii on the diagonal; zeros where there is no coupling)."""
         if i == j:
             return self.agents[i].A
-        for c in self.couplings:
-            if self._index[c.target] == i and self._index[c.source] == j:
-                return c.A
-        return np.zeros((self.agents[i].n, self.agents[j].n))
+        blk = self._blocks.get((i, j))
+        return blk if blk is not None else np.zeros((self.agents[i].n, self.agents[j].n))
 
     def offsets(self, dim: str = "n") -> np.ndarray:
         """Start of each agent's block in the collective state (``n``), input (``m``) or noise (``nw``) vector."""
@@ -177,11 +185,13 @@ class Network:
         """The collective A of (6.3), dense or as a CSR matrix."""
         off = self.offsets("n")
         blocks = [sp.coo_matrix(a.A) for a in self.agents]
-        A = sp.block_diag(blocks, format="lil")
-        for c in self.couplings:
-            i, j = self._index[c.target], self._index[c.source]
-            A[off[i]:off[i + 1], off[j]:off[j + 1]] = c.A
-        A = A.tocsr()
+        A = sp.block_diag(blocks, format="coo")
+        rows, cols, vals = [A.row], [A.col], [A.data]
+        for (i, j), blk in self._blocks.items():
+            r, c = np.nonzero(blk)
+            rows.append(r + off[i]), cols.append(c + off[j]), vals.append(blk[r, c])
+        n = off[-1]
+        A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
         return A if sparse else A.toarray()
 
     def collective_B(self, sparse: bool = False):

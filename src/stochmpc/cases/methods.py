@@ -182,9 +182,7 @@ def _build_dpsmpc(case):
     spec, c = case.network, case.controller
     design = design_dpsmpc(spec.network, Q=list(spec.Q), R=list(spec.R), N=c.horizon, tightening=c.tightening,
                            gain=c.gain, variance_weights=c.variance_weights, nominal_set_scale=c.nominal_set_scale)
-    net = spec.network
-    factories = tuple(partial(DPSMPCAgent, design.agents[i], [net.agents[j].n for j in net.neighbours(i)])
-                      for i in range(net.M))
+    factories = tuple(partial(DPSMPCAgent, a) for a in design.agents)
     return design, factories
 
 

@@ -30,7 +30,7 @@ from ..design.distributed import AgentDesign
 from .base import InfeasibleStart, StepInfo, accept_design, adopt_offline
 from .qp import ParametricQP, condensed_cost, prediction_matrices
 
-ROW_TOL = 1e-7
+ROW_TOL = 1e-6      # the solvers' feasibility tolerance: a shifted plan is admitted to it
 
 
 class Message(NamedTuple):
@@ -76,6 +76,29 @@ def unpack_symmetric(values, n: int) -> np.ndarray:
     return X.reshape(n, n)
 
 
+def triangle_map(C: np.ndarray) -> np.ndarray:
+    """The matrix of X -> C X C' on packed upper triangles (X symmetric n_j x n_j, result n_i x n_i)."""
+    nj = C.shape[1]
+    up, _ = _triu(nj)
+    cols = []
+    for k in up:
+        E = np.zeros(nj * nj)
+        E[k] = 1.0
+        E = E.reshape(nj, nj)
+        E = E + E.T - np.diag(np.diag(E))          # the symmetric matrix of one triangle entry
+        cols.append(pack_symmetric(C @ E @ C.T))
+    return np.array(cols).T.reshape(-1, len(up))
+
+
+def quadratic_features(rows: np.ndarray) -> np.ndarray:
+    """Q with Q @ tri(X) = (r' X r for every row r): r_a r_b, doubled off the diagonal."""
+    n = rows.shape[1]
+    iu = np.triu_indices(n)
+    Q = rows[:, iu[0]] * rows[:, iu[1]]
+    Q[:, iu[0] != iu[1]] *= 2.0
+    return Q.reshape(rows.shape[0], len(iu[0]))
+
+
 class DPSMPCAgent:
     """Agent i of ``dpsmpc``: the local problem (6.29) and the input (6.30).
 
@@ -83,20 +106,16 @@ class DPSMPCAgent:
     ----------
     design : AgentDesign
         Agent i's part of a :class:`~stochmpc.design.distributed.DPSMPCDesign`.
-    neighbour_sizes : sequence of int
-        n_j of every j in N_i (to read their messages); taken from the coupling blocks when omitted.
     """
 
     method = "dpsmpc"
     measures = "state"
 
-    def __init__(self, design: AgentDesign, neighbour_sizes=None):
+    def __init__(self, design: AgentDesign):
         self.design = accept_design(design, AgentDesign, "stochmpc.design.distributed.design_dpsmpc")
         d = design
         self.index = d.index
         self.name = d.name
-        self._neighbour_sizes = (list(neighbour_sizes) if neighbour_sizes is not None
-                                 else [np.shape(c)[1] for c in d.coupling_blocks])
         adopt_offline(self, "dpsmpc-agent", self._build_offline)
         self.info = StepInfo()
         self.reset()
@@ -131,8 +150,6 @@ class DPSMPCAgent:
         x_rows = np.setdiff1d(np.arange(Gv.shape[0]), s1_rows)
         self._s1_rows, self._x_rows = s1_rows, x_rows
         self._Gv, self._Gx = Gv, Gx
-        self._Gx_s1 = np.ascontiguousarray(Gx[s1_rows])
-        self._Gx_check = np.ascontiguousarray(Gx[x_rows])
         self._H, self._F, self._Y = H, Fc, Y
         # S2: z = (v, x_hat_0), plus x_t - x_hat_0 in Z (6.29b)
         nv = N * m
@@ -143,21 +160,25 @@ class DPSMPCAgent:
         self._K = d.K
         self._pred = pred
         self._terminal_h = d.terminal_h
-        # the bound (6.13) and the rows it tightens, (6.15)/(6.16) with (6.22)
-        self._Fs = np.sqrt(d.self_weight) * d.F
-        self._Cs = d.couplings()
-        self._G = d.G
-        self._srows = srows_kept
-        self._f_state = d.f_state[keep]
-        self._irowsK = d.input_rows @ d.K
-        self._s_base = (d.state_bounds - d.z_state)[keep]
-        self._i_base = d.input_bounds - d.z_input
+        # the bound (6.13) and the rows it tightens, (6.15)/(6.16) with (6.22), as linear maps on the packed
+        # upper triangle of X~ (what the messages carry): no matrix is unpacked on-line
+        self._L_self = triangle_map(np.sqrt(d.self_weight) * d.F)
+        self._L_neigh = [triangle_map(C) for C in d.couplings()]
+        self._g = np.asarray(pack_symmetric(d.G))
+        rows = np.vstack([srows_kept, d.input_rows @ d.K])
+        self._quad = quadratic_features(rows)                 # r' X r = quad @ tri(X)
+        self._factor = np.concatenate([d.f_state[keep], d.f_input])
+        self._base = np.concatenate([(d.state_bounds - d.z_state)[keep], d.input_bounds - d.z_input])
+        w = self._block_width
+        self._slots = np.concatenate([np.arange(nr), np.arange(nr + 2 * n, w)])   # tightened rows of a block
         self._neigh = [int(j) for j in d.neighbours]
+        self._influenced = [int(h) for h in d.influenced]
         self._Fi, self._Bi, self._m = d.F, d.B, m
         # when the x_hat_0-only rows lead (they are the k = 0 state and box rows), slices replace index arrays
         lead = len(x_rows)
-        if np.array_equal(x_rows, np.arange(lead)):
-            self._x_rows, self._s1_rows = slice(0, lead), slice(lead, None)
+        self._lead = lead if np.array_equal(x_rows, np.arange(lead)) else None
+        self._zeta = d.zeta
+        self._f2 = np.zeros(self._H2.shape[0])
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -165,37 +186,46 @@ class DPSMPCAgent:
         self.t = 0
         self._qp1 = ParametricQP(self._H, self._Gv[self._s1_rows])
         self._qp2 = ParametricQP(self._H2, self._G2)
-        self._window = [np.array(X) for X in d.Xtilde0]          # X~_t .. X~_{t+N-1}
-        blocks = np.empty((d.N, self._block_width))
-        for k, X in enumerate(self._window):
-            blocks[k] = self._block_rhs(X)
-        self._b = np.concatenate([blocks.ravel(), self._terminal_h])
+        self._window = [np.asarray(pack_symmetric(X)) for X in d.Xtilde0]   # tri(X~_t) .. tri(X~_{t+N-1})
+        # one buffer: the rows of (6.29d)-(6.29f) (b, shared by S1 and S2), then S2's two box rows of (6.29b)
+        nb = d.N * self._block_width + len(self._terminal_h)
+        self._rhs2 = np.empty(nb + 2 * d.n)
+        self._b = self._rhs2[:nb]
         self._blocks = self._b[:d.N * self._block_width].reshape(d.N, self._block_width)
+        for k, tri in enumerate(self._window):
+            self._blocks[k] = self._block_rhs(tri)
+        self._b[d.N * self._block_width:] = self._terminal_h
+        self._upper, self._lower = self._rhs2[nb:nb + d.n], self._rhs2[nb + d.n:]
         self._plan = None        # (v, x_hat_0) of the last applied plan
         self.counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0}
 
-    def _block_rhs(self, X: np.ndarray) -> np.ndarray:
-        """The rows of one time: state (6.15)/(6.22), the X_hat_0 box, inputs (6.16)/(6.22)."""
-        d = self.design
-        s_sd = np.sqrt(np.maximum(((self._srows @ X) * self._srows).sum(axis=1), 0.0))
-        i_sd = np.sqrt(np.maximum(((self._irowsK @ X) * self._irowsK).sum(axis=1), 0.0))
-        return np.concatenate([self._s_base - self._f_state * s_sd, self._box, self._i_base - d.f_input * i_sd])
+    def _tightened(self, tri: np.ndarray) -> np.ndarray:
+        """Right-hand sides of the state (6.15)/(6.22) and input (6.16)/(6.22) rows of one time, from tri(X~)."""
+        return self._base - self._factor * np.sqrt(np.maximum(self._quad @ tri, 0.0))
 
-    def _next_bound(self, X_own, received):
-        """(6.13) with the design's weights: X~_i at t+N from the own and the neighbours' X~ at t+N-1."""
-        F = self._Fs
-        out = F @ X_own @ F.T + self._G
-        for C, Xj in zip(self._Cs, received):
-            out += C @ Xj @ C.T
+    def _block_rhs(self, tri: np.ndarray) -> np.ndarray:
+        """The rows of one time: state, the X_hat_0 box, inputs."""
+        out = np.empty(self._block_width)
+        out[self._slots] = self._tightened(tri)
+        n = self.design.n
+        nr = self._nr
+        out[nr:nr + 2 * n] = self._box
+        return out
+
+    def _next_bound(self, tri_own, received):
+        """(6.13) with the design's weights: tri(X~_i) at t+N from the own and the neighbours' at t+N-1."""
+        out = self._L_self @ tri_own + self._g
+        for L, tri in zip(self._L_neigh, received):
+            out += L @ tri
         return out
 
     def initial_outbox(self) -> list[Message]:
         """The messages of 'step -1': X~^[i]_{N-1}, which the neighbours need at t = 0."""
         return self._outbox(self._window[-1], -1, self.design.N - 1)
 
-    def _outbox(self, X, step: int, time: int) -> list[Message]:
-        vals = pack_symmetric(X)
-        return [Message(self.index, int(h), step, time, vals) for h in self.design.influenced]
+    def _outbox(self, tri, step: int, time: int) -> list[Message]:
+        vals = tuple(tri.tolist())
+        return [Message(self.index, h, step, time, vals) for h in self._influenced]
 
     # ------------------------------------------------------------------ on-line
     def step(self, x: np.ndarray, inbox) -> tuple[np.ndarray, list[Message]]:
@@ -206,12 +236,13 @@ class DPSMPCAgent:
         received = self._read(inbox)
         u = self._decide(x)
         # (6.13): the bound N steps ahead, from the own and the received bounds at t + N - 1
-        Xnew = self._next_bound(self._window[-1], received)
+        new = self._next_bound(self._window[-1], received)
         self._window.pop(0)
-        self._window.append(Xnew)
-        self._blocks[:-1] = self._blocks[1:]
-        self._blocks[-1] = self._block_rhs(Xnew)
-        out = self._outbox(Xnew, self.t, self.t + self.design.N)
+        self._window.append(new)
+        blocks = self._blocks
+        blocks[:-1] = blocks[1:]
+        blocks[-1, self._slots] = self._tightened(new)        # the box rows stay as they are
+        out = self._outbox(new, self.t, self.t + self.design.N)
         self.t += 1
         return u, out
 
@@ -229,11 +260,11 @@ class DPSMPCAgent:
                 raise InputError("inbox", f"agent {self.name!r} at step {self.t} got a message of step {msg.step}")
             got[msg.sender] = msg
         out = []
-        for j, nj in zip(self._neigh, self._neighbour_sizes):
+        for j in self._neigh:
             if j not in got:
                 raise InputError("inbox", f"agent {self.name!r} at step {self.t} is missing the message of "
                                  f"neighbour {int(j)}")
-            out.append(unpack_symmetric(got[j].values, nj))
+            out.append(np.array(got[j].values))
         return out
 
     def _decide(self, x: np.ndarray) -> np.ndarray:
@@ -262,8 +293,8 @@ class DPSMPCAgent:
         self.counts[strategy] += 1
         self.counts["fallback"] += info.fallback
         self.counts["infeasible"] += info.infeasible
-        u_hat = self._K @ xh + v[:self._m]
-        return u_hat + self._K @ (x - xh)                     # (6.30)
+        # (6.30) u = u_hat + K (x - x_hat) with u_hat = K x_hat + v_0: the K x_hat terms cancel
+        return self._K @ x + v[:self._m]
 
     def _shifted(self):
         """x_hat_{t|t-1} and the shifted inputs (u_hat_{t+N} = K x_hat_{t+N}, i.e. v_N = 0)."""
@@ -275,11 +306,17 @@ class DPSMPCAgent:
     def _solve_s1(self, b):
         v_prev, xh_prev = self._plan
         xh = self._Fi @ xh_prev + self._Bi @ v_prev[:self._m]     # S1: x_hat_t = x_hat_{t|t-1} (6.5)
-        rhs_check = b[self._x_rows]
-        if np.any(self._Gx_check @ xh > rhs_check + ROW_TOL * np.maximum(1.0, np.abs(rhs_check))):
-            self._status1 = "infeasible"
-            return None
-        rhs = b[self._s1_rows] - self._Gx_s1 @ xh
+        slack = b - self._Gx @ xh                                  # every row of (6.29d)-(6.29f) at this x_hat
+        if self._lead is not None:
+            if self._lead and slack[:self._lead].min() < -ROW_TOL:   # k = 0 rows: conditions on x_hat alone
+                self._status1 = "infeasible"
+                return None
+            rhs = slack[self._lead:]
+        else:
+            if slack[self._x_rows].min() < -ROW_TOL:
+                self._status1 = "infeasible"
+                return None
+            rhs = slack[self._s1_rows]
         v, val, status = self._qp1.solve(self._F @ xh, rhs)
         self._status1 = status
         if status != "optimal":
@@ -287,9 +324,9 @@ class DPSMPCAgent:
         return v, xh, float(val + xh @ self._Y @ xh), "predict"
 
     def _solve_s2(self, b, x):
-        zeta = self.design.zeta
-        rhs = np.concatenate([b, x + zeta, zeta - x])               # x_t - x_hat_t in Z^[i]
-        z, val, status = self._qp2.solve(np.zeros(self._H2.shape[0]), rhs)
+        np.add(x, self._zeta, out=self._upper)                      # x_t - x_hat_t in Z^[i]
+        np.subtract(self._zeta, x, out=self._lower)
+        z, val, status = self._qp2.solve(self._f2, self._rhs2)
         self._status2 = status
         if status != "optimal":
             return None

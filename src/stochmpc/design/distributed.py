@@ -542,7 +542,7 @@ def _per_agent(name: str, value, network: Network, dim: str, definite: bool) -> 
 
 def design_dpsmpc(network: Network, Q=1.0, R=1.0, N: int = 10, *, tightening: str = "gaussian",
                   gain: str = "auto", variance_weights: str = "auto", nominal_set_scale: float | None = None,
-                  xss_limit: int = 1200) -> DPSMPCDesign:
+                  xss_limit: int = 600) -> DPSMPCDesign:
     """Offline design of distributed p-SMPC (Chapter 6) for a network of coupled subsystems.
 
     Parameters
@@ -726,10 +726,21 @@ def terminal_set(F: np.ndarray, H: np.ndarray, h: np.ndarray, max_iter: int = 50
             V = HalfspaceIntersection(np.hstack([rows, -rhs[:, None]]), np.zeros(n)).intersections
         new = H @ M
         if np.all(V @ new.T <= h + 1e-9 * np.maximum(1.0, np.abs(h))):
-            return Polytope.from_vertices(V) if n > 1 else Polytope(np.array([[1.0], [-1.0]]), np.array([hi, -lo]))
+            return _hull(V) if n > 1 else Polytope(np.array([[1.0], [-1.0]]), np.array([hi, -lo]))
         rows, rhs = np.vstack([rows, new]), np.concatenate([rhs, h])
         M = F @ M
     raise InputError("terminal_set", f"not finitely determined within {max_iter} steps")
+
+
+def _hull(V: np.ndarray) -> Polytope:
+    """The H-form of conv(V) from Qhull's facets, coplanar (triangulated) duplicates merged: no LP needed."""
+    from scipy.spatial import ConvexHull
+
+    eq = ConvexHull(V).equations                     # rows (a, c) with a' x + c <= 0 inside, |a| = 1
+    key = np.round(eq / np.maximum(np.abs(eq[:, -1:]), 1e-12), 9)
+    _, first = np.unique(key, axis=0, return_index=True)
+    eq = eq[np.sort(first)]
+    return Polytope(eq[:, :-1], -eq[:, -1])
 
 
 def _cname(a, kind: str, r: int) -> str:
@@ -758,7 +769,7 @@ def _scale(network, K, shapes, zeta1, stationary) -> float:
     return float(hi if np.isfinite(hi) else 1.0) if hi > lo else 1.0
 
 
-def _theorem3(network: Network, K, G, limit: int):
+def _theorem3(network: Network, K, G, limit: int):  # noqa: D401
     """tr X_ss of Theorem 3 and rho(A + B K); X_ss from the collective Lyapunov equation (dense, up to ``limit`` states)."""
     n = int(network.offsets("n")[-1])
     A = network.collective_A(sparse=True)
