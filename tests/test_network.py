@@ -367,6 +367,8 @@ def test_network_cli_run_writes_the_document(tmp_path, capsys):
     assert main(["run", "four-tank", "--runs", "2", "--steps", "10", "--quiet", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert doc["method"] == "dpsmpc" and doc["agents"] == ["tank12", "tank34"]
+    assert main(["run", "four-tank", "--runs", "2", "--steps", "10", "--quiet", "--plot", str(tmp_path / "p.png")]) == 0
+    assert (tmp_path / "p.png").stat().st_size > 1000
     assert main(["run", "four-tank", "--animate", str(tmp_path / "a.gif"), "--quiet"]) == 2
     assert "error: --animate:" in capsys.readouterr().err
 

@@ -51,10 +51,11 @@ def _draw_state_constraints(ax, sc, recs) -> None:
     lo, hi = xs.min(axis=0), xs.max(axis=0)
     pad = 0.1 * (hi - lo + 1e-9)
     gx = np.linspace(lo[0] - pad[0], hi[0] + pad[0], 200)
-    for c in sc.constraints:
-        if c.kind == "input":
+    owner = getattr(sc, "constraint_owner", None)     # a network: the plane is agent 0's own state
+    for k, c in enumerate(sc.constraints):
+        if c.kind == "input" or (owner is not None and owner[k] != 0):
             continue
-        g = c.on_state(sc.system)
+        g = c.a if owner is not None else c.on_state(sc.system)
         if len(g) < 2 or np.any(g[2:]):
             continue
         if abs(g[1]) > 1e-12:
