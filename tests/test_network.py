@@ -426,3 +426,28 @@ def test_structural_failures_exit_2(tmp_path, capsys, values, where):
     err = capsys.readouterr().err.strip()
     assert err.startswith(where), err
     assert len(err.splitlines()) == 1
+
+
+def test_skipping_s2_by_its_bound_changes_no_decision():
+    case = chain_case(4)
+    _, sc = scenario_for(case, "dpsmpc")
+    net = sc.network
+    runs = []
+    for skip in (True, False):
+        agents = InProcessAgents([lambda a=a, skip=skip: DPSMPCAgent(a.design, skip_s2_by_bound=skip)
+                                  for a in InProcessAgents(sc.agent_factories).agents])
+        router = Router([net.influenced(j) for j in range(net.M)])
+        inboxes = router.route(agents.initial_outboxes())
+        rng = np.random.default_rng(1)
+        x = np.array(sc.x0)
+        us, strategies = [], []
+        for _ in range(60):
+            res = agents.step_all(net.split(x), inboxes)
+            us.append(np.concatenate([r[0] for r in res]))
+            strategies.append([r[2][0] for r in res])
+            inboxes = router.route([r[1] for r in res])
+            x = net.collective_A() @ x + net.collective_B() @ us[-1] + 0.1 * rng.standard_normal(x.size)
+        runs.append((np.array(us), strategies, sum(a._qp2.calls for a in agents.agents)))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    assert runs[0][1] == runs[1][1]
+    assert runs[0][2] < runs[1][2] / 2          # and most S2 problems were not solved

@@ -106,12 +106,16 @@ class DPSMPCAgent:
     ----------
     design : AgentDesign
         Agent i's part of a :class:`~stochmpc.design.distributed.DPSMPCDesign`.
+    skip_s2_by_bound : bool
+        Do not solve S2 when a lower bound on its value (from the unconstrained problem) already exceeds
+        S1's optimum: the choice of (6.29b) is the same, one QP fewer.
     """
 
     method = "dpsmpc"
     measures = "state"
 
-    def __init__(self, design: AgentDesign):
+    def __init__(self, design: AgentDesign, skip_s2_by_bound: bool = True):
+        self.skip_s2_by_bound = bool(skip_s2_by_bound)
         self.design = accept_design(design, AgentDesign, "stochmpc.design.distributed.design_dpsmpc")
         d = design
         self.index = d.index
@@ -179,6 +183,10 @@ class DPSMPCAgent:
         self._lead = lead if np.array_equal(x_rows, np.arange(lead)) else None
         self._zeta = d.zeta
         self._f2 = np.zeros(self._H2.shape[0])
+        # S2's value is at least min_v J(v, x_hat) = x_hat' P x_hat >= lambda_min(P) ||x_hat||^2 (P > 0, the Schur
+        # complement of S2's Hessian), and ||x_hat|| >= the distance from 0 to the box x_t (+) -Z
+        P = Y - 0.5 * Fc.T @ np.linalg.solve(H, Fc)
+        self._s2_floor = max(0.0, float(np.linalg.eigvalsh(0.5 * (P + P.T)).min())) * (1 - 1e-9)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -274,7 +282,9 @@ class DPSMPCAgent:
         self._status1 = self._status2 = "optimal"
         if self._plan is not None:
             best = self._solve_s1(b)
-        s2 = self._solve_s2(b, x)
+        s2 = None
+        if best is None or not self.skip_s2_by_bound or self._s2_bound(x) < best[2]:   # S2 wins only if strictly cheaper
+            s2 = self._solve_s2(b, x)
         if s2 is not None and (best is None or s2[2] < best[2]):
             best = s2
         if best is None:
@@ -322,6 +332,12 @@ class DPSMPCAgent:
         if status != "optimal":
             return None
         return v, xh, float(val + xh @ self._Y @ xh), "predict"
+
+    def _s2_bound(self, x) -> float:
+        """A lower bound on S2's optimal value; when it exceeds S1's, S2 cannot be chosen and is not solved."""
+        gap = np.abs(x) - self._zeta
+        gap = gap[gap > 0]
+        return self._s2_floor * float(gap @ gap)
 
     def _solve_s2(self, b, x):
         np.add(x, self._zeta, out=self._upper)                      # x_t - x_hat_t in Z^[i]
