@@ -31,6 +31,7 @@ from .base import InfeasibleStart, StepInfo, accept_design, adopt_offline
 from .qp import ParametricQP, condensed_cost, prediction_matrices
 
 ROW_TOL = 1e-6      # the solvers' feasibility tolerance: a shifted plan is admitted to it
+FREE_MARGIN = 1e-9  # the unconstrained S1 optimum is taken only strictly inside every row (no near-active row)
 
 
 class Message(NamedTuple):
@@ -186,6 +187,11 @@ class DPSMPCAgent:
         # S2's value is at least min_v J(v, x_hat) = x_hat' P x_hat >= lambda_min(P) ||x_hat||^2 (P > 0, the Schur
         # complement of S2's Hessian), and ||x_hat|| >= the distance from 0 to the box x_t (+) -Z
         P = Y - 0.5 * Fc.T @ np.linalg.solve(H, Fc)
+        # S1's unconstrained minimiser v = -H^-1 F x_hat and value x_hat' P x_hat: the optimum whenever it
+        # satisfies every row (H > 0), which is most steps once the nominal state has settled
+        self._v_free = -np.linalg.solve(H, Fc)
+        self._P_free = 0.5 * (P + P.T)
+        self._G1 = np.ascontiguousarray(Gv[s1_rows])
         self._s2_floor = max(0.0, float(np.linalg.eigvalsh(0.5 * (P + P.T)).min())) * (1 - 1e-9)
 
     # ------------------------------------------------------------------ state
@@ -283,7 +289,8 @@ class DPSMPCAgent:
         if self._plan is not None:
             best = self._solve_s1(b)
         s2 = None
-        if best is None or not self.skip_s2_by_bound or self._s2_bound(x) < best[2]:   # S2 wins only if strictly cheaper
+        # S2 is chosen only if strictly cheaper than S1, and its value is >= 0 and >= the bound
+        if best is None or not self.skip_s2_by_bound or (best[2] > 0 and self._s2_bound(x) < best[2]):
             s2 = self._solve_s2(b, x)
         if s2 is not None and (best is None or s2[2] < best[2]):
             best = s2
@@ -327,6 +334,10 @@ class DPSMPCAgent:
                 self._status1 = "infeasible"
                 return None
             rhs = slack[self._s1_rows]
+        v = self._v_free @ xh
+        if (self._G1 @ v - rhs).max() <= -FREE_MARGIN:       # strictly inside: the unconstrained optimum
+            self._status1 = "optimal"
+            return v, xh, float(xh @ self._P_free @ xh), "predict"
         v, val, status = self._qp1.solve(self._F @ xh, rhs)
         self._status1 = status
         if status != "optimal":
@@ -360,15 +371,17 @@ class DPSMPCAgent:
         return u, out, (i.strategy, i.fallback, i.infeasible, i.cost), dt
 
     def inject_failures(self, steps: int) -> None:
-        """Make both QPs report a solver failure for the next ``steps`` steps (tests of the fallback)."""
-        for qp in (self._qp1, self._qp2):
-            original = qp.solve
-            remaining = [steps]
+        """Make S1 and S2 both fail (as a solver failure would) for the next ``steps`` steps (tests of the fallback)."""
+        remaining = [steps, steps]
 
-            def failing(f, b, original=original, remaining=remaining):
-                if remaining[0] > 0:
-                    remaining[0] -= 1
-                    return None, np.inf, "failed"
-                return original(f, b)
+        def failing(which, solve):
+            def run(*args):
+                if remaining[which] > 0:
+                    remaining[which] -= 1
+                    setattr(self, f"_status{which + 1}", "failed")
+                    return None
+                return solve(*args)
+            return run
 
-            qp.solve = failing
+        self._solve_s1 = failing(0, self._solve_s1)
+        self._solve_s2 = failing(1, self._solve_s2)

@@ -126,7 +126,7 @@ def exp_four_tank(ctx: Context) -> dict:
 
 
 # ---------------------------------------------------------------------------- scaling in M
-def chain_case(M: int, steps: int = 20):
+def chain_case(M: int, steps: int = 60):
     return case_from_dict({"name": f"tank-chain-{M}", "network": {"generator": {"kind": "chain", "agents": M}},
                            "controller": {"method": "dpsmpc", "horizon": 10, "Q": 1.0, "R": 0.1},
                            "simulation": {"steps": steps, "runs": 1}})
@@ -193,7 +193,7 @@ def exp_scaling_network(ctx: Context) -> dict:
     rows.append(row("log-log slope of the agent step time in M", study["agent_step_ms_slope"], None, method="dpsmpc"))
     return experiment("scaling-network", "Distributed against centralised design and step times as the network grows",
                       rows, ["scaling-network.png"],
-                      f"Chains of M coupled two-tank pairs (N = 10), one run of 20 steps each. The centralised "
+                      f"Chains of M coupled two-tank pairs (N = 10), one run of 60 steps each. The centralised "
                       f"psmpc-fixed is designed until one design takes more than a third of the budget of "
                       f"{study['budget_s']:g} s (the next doubling would pass it). The network step runs the agents "
                       "one after the other in one process, so it is M agent steps; on M machines it would be one.")
