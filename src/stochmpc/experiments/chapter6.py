@@ -157,7 +157,10 @@ def network_scaling(quick: bool = True, budget_s: float | None = None) -> dict:
             out["central"]["M"].append(M)
             out["central"]["design_s"].append(dt)
             out["central"]["step_ms"].append(1e3 * float(np.median(crec.step_times)))
-            central_open = dt < budget / 3      # the next size would pass the budget (growth >= 3x per doubling)
+            # the next size's design, predicted from the growth seen so far (8x per doubling before any is seen)
+            times = out["central"]["design_s"]
+            growth = times[-1] / times[-2] if len(times) > 1 and times[-2] > 0 else 8.0
+            central_open = dt * max(growth, 2.0) <= budget
     for key in ("design_s", "agent_step_ms"):
         x, y = np.log(out["M"][len(sizes) // 2:]), np.log(out[key][len(sizes) // 2:])
         out[f"{key}_slope"] = float(np.polyfit(x, y, 1)[0])
@@ -194,8 +197,8 @@ def exp_scaling_network(ctx: Context) -> dict:
     return experiment("scaling-network", "Distributed against centralised design and step times as the network grows",
                       rows, ["scaling-network.png"],
                       f"Chains of M coupled two-tank pairs (N = 10), one run of 60 steps each. The centralised "
-                      f"psmpc-fixed is designed until one design takes more than a third of the budget of "
-                      f"{study['budget_s']:g} s (the next doubling would pass it). The network step runs the agents "
+                      f"psmpc-fixed is designed while the next doubling, predicted from the growth measured so far, "
+                      f"stays within the budget of {study['budget_s']:g} s. The network step runs the agents "
                       "one after the other in one process, so it is M agent steps; on M machines it would be one.")
 
 
