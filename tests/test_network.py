@@ -61,7 +61,7 @@ def test_lemma5_bound_holds_on_random_networks(rule):
     for trial in range(40):
         net = random_network(rng, int(rng.integers(2, 6)))
         K = [rng.normal(size=(1, 2)) * 0.3 for _ in range(net.M)]
-        assert true_and_bound(net, K, rule) >= -1e-9 * 10, f"trial {trial}"
+        assert true_and_bound(net, K, rule) >= -1e-9, f"trial {trial}"
 
 
 def test_lemma5_count_as_printed_is_not_a_bound():
@@ -157,12 +157,24 @@ def chain_case(M=4):
         "simulation": {"steps": 12, "runs": 4}})
 
 
+def start(sc, factories=None):
+    """(agents, router, inboxes of t = 0) of a network scenario, in-process."""
+    net = sc.network
+    agents = InProcessAgents(factories or sc.agent_factories)
+    router = Router([net.influenced(j) for j in range(net.M)])
+    return agents, router, Router(router.allowed).route(agents.initial_outboxes())
+
+
+def advance(net, x, results, noise=None):
+    """x_{t+1} of the collective plant (6.3) for the agents' inputs."""
+    u = np.concatenate([r[0] for r in results])
+    return net.collective_A() @ x + net.collective_B() @ u + (0 if noise is None else noise)
+
+
 def closed_loop_inputs(sc, perturb_at=None, steps=8):
     """Agent 0's inputs over a closed loop; at ``perturb_at`` the states of agents 2 and 3 jump."""
     net = sc.network
-    agents = InProcessAgents(sc.agent_factories)
-    router = Router([net.influenced(j) for j in range(net.M)])
-    inboxes = Router([net.influenced(j) for j in range(net.M)]).route(agents.initial_outboxes())
+    agents, router, inboxes = start(sc)
     rng = np.random.default_rng(0)
     x = np.array(sc.x0)
     off = net.offsets("n")
@@ -174,8 +186,7 @@ def closed_loop_inputs(sc, perturb_at=None, steps=8):
         u0.append(res[0][0].copy())
         inboxes = router.route([r[1] for r in res])
         assert {m.sender for m in inboxes[0]} == set(net.neighbours(0))
-        x = net.collective_A() @ x + net.collective_B() @ np.concatenate([r[0] for r in res])
-        x += 0.05 * rng.standard_normal(x.size)
+        x = advance(net, x, res, 0.05 * rng.standard_normal(x.size))
     return np.array(u0)
 
 
@@ -236,15 +247,19 @@ def test_network_document_fields():
 
 
 @pytest.mark.slow
-def test_agents_as_dask_actors_give_the_identical_document():
+def test_agents_as_dask_actors_and_dask_runs_give_the_identical_document():
     distributed = pytest.importorskip("distributed")
     case = sm.builtin_case("four-tank")
     local = run_case(case, runs=2, steps=15, workers=1).document
+    chain = chain_case(4)
+    chain_local = run_case(chain, runs=6, steps=12, workers=1).document
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cl, \
             distributed.Client(cl) as client:
         remote = run_case(case, runs=2, steps=15, agents_on_dask=client).document
+        chain_remote = run_case(chain, runs=6, steps=12, executor=client).document   # runs as Dask tasks
     timing = {"step_time_ms", "agent_step_time_ms", "network_step_time_ms", "design_time_s"}
-    assert {k: v for k, v in local.items() if k not in timing} == {k: v for k, v in remote.items() if k not in timing}
+    for a, b in ((local, remote), (chain_local, chain_remote)):
+        assert {k: v for k, v in a.items() if k not in timing} == {k: v for k, v in b.items() if k not in timing}
 
 
 # ---------------------------------------------------------------------------- reliability
@@ -277,9 +292,7 @@ def test_injected_solver_failures_apply_the_shifted_plan():
     case = sm.builtin_case("four-tank")
     _, sc = scenario_for(case, "dpsmpc")
     net = sc.network
-    agents = InProcessAgents(sc.agent_factories)
-    router = Router([net.influenced(j) for j in range(net.M)])
-    inboxes = router.route(agents.initial_outboxes())
+    agents, router, inboxes = start(sc)
     x = np.array(sc.x0)
     for t in range(6):
         if t == 3:
@@ -295,7 +308,7 @@ def test_injected_solver_failures_apply_the_shifted_plan():
         else:
             assert res[0][2][1] is False
         inboxes = router.route([r[1] for r in res])
-        x = net.collective_A() @ x + net.collective_B() @ np.concatenate([r[0] for r in res])
+        x = advance(net, x, res)
 
 
 # ---------------------------------------------------------------------------- bad input
@@ -434,10 +447,8 @@ def test_skipping_s2_by_its_bound_changes_no_decision():
     net = sc.network
     runs = []
     for skip in (True, False):
-        agents = InProcessAgents([lambda a=a, skip=skip: DPSMPCAgent(a.design, skip_s2_by_bound=skip)
-                                  for a in InProcessAgents(sc.agent_factories).agents])
-        router = Router([net.influenced(j) for j in range(net.M)])
-        inboxes = router.route(agents.initial_outboxes())
+        agents, router, inboxes = start(sc, [lambda a=a, skip=skip: DPSMPCAgent(a.design, skip_s2_by_bound=skip)
+                                             for a in InProcessAgents(sc.agent_factories).agents])
         rng = np.random.default_rng(1)
         x = np.array(sc.x0)
         us, strategies = [], []
@@ -446,7 +457,7 @@ def test_skipping_s2_by_its_bound_changes_no_decision():
             us.append(np.concatenate([r[0] for r in res]))
             strategies.append([r[2][0] for r in res])
             inboxes = router.route([r[1] for r in res])
-            x = net.collective_A() @ x + net.collective_B() @ us[-1] + 0.1 * rng.standard_normal(x.size)
+            x = advance(net, x, res, 0.1 * rng.standard_normal(x.size))
         runs.append((np.array(us), strategies, sum(a._qp2.calls for a in agents.agents)))
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
     assert runs[0][1] == runs[1][1]

@@ -44,11 +44,7 @@ class NetworkSpec:
 def parse_network(data: dict, noise_parser, constraint_parser) -> tuple[NetworkSpec, dict]:
     """Validate ``[network]``; returns the spec and the raw controller/simulation tables completed."""
     t = data["network"]
-    if not isinstance(t, dict):
-        raise InputError("network", "must be a table")
-    for key in t:
-        if key not in NETWORK_KEYS:
-            raise InputError(f"network.{key}", f"unknown key (allowed: {', '.join(sorted(NETWORK_KEYS))})")
+    _checked_table(t, "network", NETWORK_KEYS, ())
     if "generator" in t:
         if "agents" in t or "couplings" in t:
             raise InputError("network.generator", "give either a generator or agents and couplings")
@@ -59,14 +55,7 @@ def parse_network(data: dict, noise_parser, constraint_parser) -> tuple[NetworkS
     agents, Qs, Rs, x0s = [], [], [], []
     for i, a in enumerate(agents_t):
         where = f"network.agents[{i}]"
-        if not isinstance(a, dict):
-            raise InputError(where, "must be a table")
-        for key in a:
-            if key not in AGENT_KEYS:
-                raise InputError(f"{where}.{key}", f"unknown key (allowed: {', '.join(sorted(AGENT_KEYS))})")
-        for key in ("name", "A", "B", "noise", "constraints"):
-            if key not in a:
-                raise InputError(f"{where}.{key}", "is required")
+        _checked_table(a, where, AGENT_KEYS, ("name", "A", "B", "noise", "constraints"))
         name = a["name"]
         if not isinstance(name, str) or not name:
             raise InputError(f"{where}.name", "must be a non-empty string")
@@ -104,14 +93,7 @@ def parse_network(data: dict, noise_parser, constraint_parser) -> tuple[NetworkS
     sizes = {ag.name: ag.n for ag in agents}
     for k, c in enumerate(items):
         where = f"network.couplings[{k}]"
-        if not isinstance(c, dict):
-            raise InputError(where, "must be a table")
-        for key in c:
-            if key not in COUPLING_KEYS:
-                raise InputError(f"{where}.{key}", f"unknown key (allowed: {', '.join(sorted(COUPLING_KEYS))})")
-        for key in ("to", "from", "A"):
-            if key not in c:
-                raise InputError(f"{where}.{key}", "is required")
+        _checked_table(c, where, COUPLING_KEYS, ("to", "from", "A"))
         for key in ("to", "from"):
             if not isinstance(c[key], str) or c[key] not in names:
                 raise InputError(f"{where}.{key}", f"unknown agent {c[key]!r}; agents: {', '.join(sizes)}")
@@ -122,6 +104,18 @@ def parse_network(data: dict, noise_parser, constraint_parser) -> tuple[NetworkS
     except InputError as err:
         raise InputError(f"network.{err.where}", err.what) from None
     return NetworkSpec(network, tuple(Qs), tuple(Rs), None), {"x0": x0s}
+
+
+def _checked_table(t, where: str, allowed: set, required: tuple) -> None:
+    """A table with only ``allowed`` keys and every ``required`` one (errors name the field)."""
+    if not isinstance(t, dict):
+        raise InputError(where, "must be a table")
+    for key in t:
+        if key not in allowed:
+            raise InputError(f"{where}.{key}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+    for key in required:
+        if key not in t:
+            raise InputError(f"{where}.{key}", "is required")
 
 
 def collective_tables(spec: NetworkSpec, data: dict, x0s: list) -> dict:
@@ -165,11 +159,7 @@ def generate_network_table(g: dict) -> dict:
     agent's upper tank with strength ``coupling`` (A_ij = [[0, c], [0, 0]]), as tank 4 feeds tank 1 in §6.5.
     Chain: neighbours i - 1 and i + 1; grid (rows x cols): the four nearest.
     """
-    if not isinstance(g, dict):
-        raise InputError("network.generator", "must be a table")
-    for key in g:
-        if key not in GENERATOR_KEYS:
-            raise InputError(f"network.generator.{key}", f"unknown key (allowed: {', '.join(sorted(GENERATOR_KEYS))})")
+    _checked_table(g, "network.generator", GENERATOR_KEYS, ())
     kind = g.get("kind", "chain")
     if kind not in ("chain", "grid"):
         raise InputError("network.generator.kind", f"must be chain or grid, got {kind!r}")
