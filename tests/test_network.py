@@ -462,3 +462,15 @@ def test_skipping_s2_by_its_bound_changes_no_decision():
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
     assert runs[0][1] == runs[1][1]
     assert runs[0][2] < runs[1][2] / 2          # and most S2 problems were not solved
+
+
+def test_readme_network_example_runs_as_printed():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = text.split("A network (Chapter 6)", 1)[1].split("```python", 1)[1].split("```", 1)[0]
+    scope = {"np": np, "sm": sm}
+    exec(block, scope)                                             # noqa: S102 - the README's own code
+    agents, x = scope["agents"], scope["x"]
+    assert all(a.counts["fallback"] == 0 and a.counts["infeasible"] == 0 for a in agents)
+    assert np.linalg.norm(x) < 5.0

@@ -1,8 +1,8 @@
 """stochmpc: stochastic MPC of linear systems with additive, possibly unbounded noise and chance constraints.
 
-The flat public API follows the thesis' layers: model and noise, the Chapter 2 toolkit
-(:mod:`stochmpc.chance`), sets, the Chapter 3 offline design, online controllers, simulation
-and Monte Carlo, cases, and the CLI/report.
+The flat public API follows the thesis' layers: model and noise (and, for Part II, networks of
+subsystems), the Chapter 2 toolkit (:mod:`stochmpc.chance`), sets, the offline designs, online
+controllers and agents, simulation and Monte Carlo, cases, and the CLI/report.
 """
 
 from .cases import BUILTIN, Case, builtin_case, load_case_file, resolve_case
@@ -21,6 +21,7 @@ from .control import (
     TubeMPC,
     make_psmpc_controller,
 )
+from .control.distributed import DPSMPCAgent, Message
 from .design import (
     PSMPCDesign,
     design_avsmpc,
@@ -30,7 +31,9 @@ from .design import (
     design_scenario,
     design_tsmpc,
 )
+from .design.distributed import DPSMPCDesign, design_dpsmpc
 from .model import LinearSystem, Preview, lqr_gain
+from .network import BlockNoise, Coupling, Network, Subsystem
 from .noise import (
     EmpiricalNoise,
     GaussianNoise,
@@ -42,6 +45,7 @@ from .noise import (
 )
 from .sets import Polytope, maximal_positive_invariant, mrpi_outer_approximation
 from .sim import Scenario, monte_carlo, simulate
+from .sim.network import NetworkScenario, Router, simulate_network
 
 __version__ = "0.1.0"
 
@@ -54,4 +58,6 @@ __all__ = [
     "NominalMPC", "RobustMPC", "TubeMPC", "AverageViolationMPC", "ScenarioMPC", "design_nominal", "design_robust",
     "design_tsmpc", "design_avsmpc", "design_scenario",
     "Case", "builtin_case", "load_case_file", "resolve_case", "BUILTIN", "run_case", "compare_case",
+    "Subsystem", "Coupling", "Network", "BlockNoise", "design_dpsmpc", "DPSMPCDesign", "DPSMPCAgent", "Message",
+    "NetworkScenario", "Router", "simulate_network",
 ]
