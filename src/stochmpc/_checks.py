@@ -73,15 +73,27 @@ def as_scalar(name: str, value: Any, *, positive: bool = False, nonnegative: boo
     return x
 
 
-def as_int(name: str, value: Any, *, minimum: int | None = None) -> int:
-    """Return ``value`` as an int (no silent truncation of 2.5), at least ``minimum``."""
+def as_int(name: str, value: Any, *, minimum: int | None = None, maximum: int | None = None) -> int:
+    """Return ``value`` as an int (no silent truncation of 2.5), in [``minimum``, ``maximum``].
+
+    A float is taken only where it is a whole number that floats represent exactly (|x| <= 2^53): 1e300
+    is no horizon.
+    """
     if isinstance(value, bool) or not (isinstance(value, (int, np.integer)) or
-                                       (isinstance(value, float) and value.is_integer())):
+                                       (isinstance(value, float) and value.is_integer() and abs(value) <= 2.0**53)):
         raise InputError(name, "must be a whole number")
     v = int(value)
     if minimum is not None and v < minimum:
         raise InputError(name, f"must be >= {minimum}, got {v}")
+    if maximum is not None and v > maximum:
+        raise InputError(name, f"must be <= {maximum}, got {v}")
     return v
+
+
+MAX_HORIZON = 10_000          # prediction horizons (a condensed QP of N = 10^4 is already far beyond real time)
+MAX_STEPS = 10_000_000        # closed-loop steps per run
+MAX_RUNS = 100_000_000        # Monte Carlo runs
+MAX_SEED = 2**63 - 1
 
 
 def check_probability(name: str, p: Any) -> float:
@@ -111,9 +123,15 @@ def check_covariance(name: str, value: Any, size: int | None = None) -> np.ndarr
     return m
 
 
+WEIGHT_LIMIT = 1e100
+
+
 def weight_matrix(name: str, value: Any, size: int, *, definite: bool) -> np.ndarray:
     """A weight given as a number (times identity), a list (its diagonal) or a matrix."""
     m = check_covariance(name, value, size)
+    if np.abs(m).max(initial=0.0) > WEIGHT_LIMIT:
+        raise InputError(name, f"entries beyond {WEIGHT_LIMIT:g} in magnitude leave no meaningful design (the "
+                         "Riccati and Lyapunov equations overflow); scale the weights")
     if definite and np.linalg.eigvalsh(m).min() <= 1e-12 * max(1.0, np.abs(m).max()):
         raise InputError(name, "must be positive definite")
     return m

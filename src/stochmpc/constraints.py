@@ -10,6 +10,7 @@ from ._checks import InputError, as_scalar, as_vector, check_probability
 from .model import LinearSystem
 
 KINDS = ("state", "input", "output")
+LARGE = 1e100      # bounds and coefficients beyond this are no constraint, or overflow the tightening
 
 
 @dataclass(frozen=True, eq=False)
@@ -28,9 +29,15 @@ class ChanceConstraint:
         a = as_vector("a", self.a)
         if not np.any(a):
             raise InputError("a", "must not be all zeros")
+        if np.abs(a).max() > LARGE:
+            raise InputError("a", f"entries beyond {LARGE:g} in magnitude overflow the tightening; scale the row")
         a.setflags(write=False)
         object.__setattr__(self, "a", a)
-        object.__setattr__(self, "b", as_scalar("b", self.b))
+        b = as_scalar("b", self.b)
+        if abs(b) > LARGE:
+            raise InputError("b", f"{b:g} is beyond {LARGE:g} in magnitude: no constraint at all (remove it) or a "
+                             "scaling mistake")
+        object.__setattr__(self, "b", b)
         object.__setattr__(self, "p", check_probability("p", self.p))
         if not self.name:
             object.__setattr__(self, "name", describe(self.kind, a, self.b))

@@ -157,8 +157,14 @@ def _truncated_variance_factor(beta: float) -> float:
     return float(1 - 2 * beta * np.exp(-0.5 * beta**2) / np.sqrt(2 * np.pi) / mass)
 
 
+TRUNCATION_LIMIT = 1e3     # bounds beyond this many standard deviations are no truncation at all
+
+
 def truncated_normal_sigma(variance: float, bound: float) -> float:
     """Scale sigma of N(0, sigma^2) truncated to [-bound, bound] whose variance is ``variance``."""
+    if bound > TRUNCATION_LIMIT * np.sqrt(variance):
+        raise InputError("bound", f"{bound:g} is beyond {TRUNCATION_LIMIT:g} standard deviations, where truncation "
+                         "changes nothing; use distribution = \"gaussian\"")
     if variance >= bound**2 / 3:
         raise InputError("bound", f"a truncated Gaussian on [-{bound:g}, {bound:g}] has variance below "
                          f"{bound**2 / 3:.4g} (the uniform's); cov entry {variance:.4g} is too large")
@@ -394,7 +400,8 @@ class EmpiricalNoise(NoiseModel):
 
 
 def _check_bound_consistency(noise: _ProductNoise) -> None:
-    if noise._given_bound is not None and not np.isclose(noise._given_bound, noise.bound, rtol=1e-3):
+    # 1 %: an engineer's rounded bound (0.0173 for cov 1e-4, whose bound is 0.017320...) is the same law
+    if noise._given_bound is not None and not np.isclose(noise._given_bound, noise.bound, rtol=1e-2):
         raise InputError("bound", f"{noise._given_bound:g} is inconsistent with cov for {noise.kind} noise "
                          f"(cov implies a bound of {noise.bound:.6g})")
 

@@ -241,6 +241,6 @@ METHODS: dict[str, Method] = {
 
 
 def get_method(name: str, where: str = "method") -> Method:
-    if name not in METHODS:
+    if not isinstance(name, str) or name not in METHODS:
         raise InputError(where, f"unknown method {name!r}; one of {', '.join(METHODS)}")
     return METHODS[name]

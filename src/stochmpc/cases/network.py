@@ -28,6 +28,7 @@ TANK_PAIRS = (
     {"A": [[0.99, 0.0], [0.0, 0.96]], "B": [[0.06], [0.05]], "lower": [-12.783, -1.634], "coupling": 0.03},
 )
 LEVEL_RANGE = 40.0     # x_max = 40 + x_min (§6.5)
+MAX_AGENTS = 65_536    # generated networks
 PUMP = 3.0             # |u| <= 3 V
 
 
@@ -164,17 +165,19 @@ def generate_network_table(g: dict) -> dict:
     if kind not in ("chain", "grid"):
         raise InputError("network.generator.kind", f"must be chain or grid, got {kind!r}")
     if kind == "chain":
-        M = as_int("network.generator.agents", g.get("agents", 8), minimum=2)
+        M = as_int("network.generator.agents", g.get("agents", 8), minimum=2, maximum=MAX_AGENTS)
         pos = [(0, i) for i in range(M)]
     else:
-        rows = as_int("network.generator.rows", g.get("rows", 4), minimum=1)
-        cols = as_int("network.generator.cols", g.get("cols", 4), minimum=1)
+        rows = as_int("network.generator.rows", g.get("rows", 4), minimum=1, maximum=MAX_AGENTS)
+        cols = as_int("network.generator.cols", g.get("cols", 4), minimum=1, maximum=MAX_AGENTS)
+        if rows * cols > MAX_AGENTS:
+            raise InputError("network.generator.rows", f"rows x cols must be <= {MAX_AGENTS}, got {rows * cols}")
         if rows * cols < 2:
             raise InputError("network.generator.rows", "a grid needs at least two agents")
         pos = [(r, c) for r in range(rows) for c in range(cols)]
     coupling = as_scalar("network.generator.coupling", g.get("coupling", 0.02), nonnegative=True)
     W = as_scalar("network.generator.noise_cov", g.get("noise_cov", 0.01), positive=True)
-    seed = as_int("network.generator.seed", g.get("seed", 0), minimum=0)
+    seed = as_int("network.generator.seed", g.get("seed", 0), minimum=0, maximum=2**63 - 1)
     p_x = as_scalar("network.generator.p_state", g.get("p_state", 0.2), positive=True)
     p_u = as_scalar("network.generator.p_input", g.get("p_input", 0.1), positive=True)
     x0_scale = as_scalar("network.generator.x0_scale", g.get("x0_scale", 0.25), nonnegative=True)

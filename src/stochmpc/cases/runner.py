@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from .._checks import InputError, as_int
+from .._checks import MAX_RUNS, MAX_STEPS, InputError, as_int
 from ..control.base import InfeasibleStart
 from ..sim import MonteCarloResult, Scenario, monte_carlo
 from ..sim.network import NetworkScenario
@@ -29,7 +29,7 @@ def scenario_for(case: Case, method: str, steps: int | None = None, actors=None)
     m = get_method(method, "--method")
     case = case.for_method(method)
     sim = case.simulation
-    steps = sim.steps if steps is None else as_int("--steps", steps, minimum=1)
+    steps = sim.steps if steps is None else as_int("--steps", steps, minimum=1, maximum=MAX_STEPS)
     if m.family == "network":
         return network_scenario(case, m, steps, actors)
     if case.network is not None and not case.constraints:
@@ -86,7 +86,7 @@ def run_case(case: Case, method: str | None = None, *, runs: int | None = None, 
     _check_start(scenario)
     if agents_on_dask is not None:
         workers, executor = 1, None
-    runs = case.simulation.runs if runs is None else as_int("--runs", runs, minimum=1)
+    runs = case.simulation.runs if runs is None else as_int("--runs", runs, minimum=1, maximum=MAX_RUNS)
     seed = case.simulation.seed if seed is None else as_int("--seed", seed, minimum=0)
     result = monte_carlo(scenario, runs, seed, workers=workers, executor=executor, progress=progress,
                          keep_trajectories=keep_trajectories)

@@ -51,7 +51,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.optimize import linprog
 
-from .._checks import InputError, as_int, weight_matrix
+from .._checks import MAX_HORIZON, InputError, as_int, weight_matrix
 from ..chance.ffunc import f_factor
 from ..model import lqr_gain, spectral_radius
 from ..network import Network
@@ -573,7 +573,7 @@ def design_dpsmpc(network: Network, Q=1.0, R=1.0, N: int = 10, *, tightening: st
     """
     t_start = time.perf_counter()
     timings = {}
-    N = as_int("controller.horizon", N, minimum=1)
+    N = as_int("controller.horizon", N, minimum=1, maximum=MAX_HORIZON)
     if tightening not in TIGHTENINGS:
         raise InputError("controller.tightening", f"distributed p-SMPC tightens with a variance bound, so it takes "
                          f"one of {', '.join(TIGHTENINGS)}, got {tightening!r}")

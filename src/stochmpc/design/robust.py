@@ -92,7 +92,8 @@ def design_robust(system: LinearSystem, noise: NoiseModel, constraints: list[Cha
                                                system.Bw, wb)
     except EmptyTerminalSet:
         raise InputError("controller.disturbance_bound", "the worst-case disturbance exhausts the constraints: "
-                         "no robust invariant terminal set exists (reduce the bound or relax the constraints)") from None
+                         "no robust invariant terminal set exists (reduce the bound, relax the constraints, or use "
+                         "robust_policy = \"tube\" with its tube gain controller.gain_R)") from None
     return RobustDesign(A=system.A.copy(), B=system.B.copy(), Bw=system.Bw.copy(), Q=Q, R=R, N=N, K=K, S=S,
                         w_bounds=wb, state_rows=Gs, state_bounds=hs, input_rows=Cu, input_bounds=hu,
                         terminal_H=Xf.H.copy(), terminal_h=Xf.h.copy())

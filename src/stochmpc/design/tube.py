@@ -328,7 +328,8 @@ def _tube_core(system, noise, constraints, Q, R, N, rule, inputs, L, bound, tau_
         i = int(np.flatnonzero(hs - tau - beta_tail <= 0)[0])
         raise InputError("controller.disturbance_bound",
                          f"the mixed tightening of state row {i} reaches {tau[i] + beta_tail[i]:.4g} >= its bound "
-                         f"{hs[i]:g}: no tube with this disturbance bound (reduce it or relax the constraint)")
+                         f"{hs[i]:g}: no tube with this disturbance bound (reduce it, relax the constraint, or change the tube "
+                         "gain with controller.gain_R)")
     if terminal and inputs == "chance":
         raise InputError("controller.tube_inputs", "\"chance\" input rows have no terminal ingredients: use it "
                          "with terminal_set = false, or tube_inputs = \"robust\"")
@@ -337,7 +338,8 @@ def _tube_core(system, noise, constraints, Q, R, N, rule, inputs, L, bound, tau_
         raise InputError("controller.tube_inputs",
                          f"the worst-case input tightening of input row {i} is {ubeta_tail[i]:.4g} >= its bound "
                          f"{hu[i]:g}: hard input constraints cannot be kept robustly; use tube_inputs = \"ignore\" "
-                         "(the thesis' §4.1 simplification) or a smaller disturbance bound")
+                         "(the thesis' §4.1 simplification), a smaller disturbance bound, or a gentler tube gain "
+                         "(a larger controller.gain_R)")
     Xf = Polytope(np.zeros((0, system.n)), np.zeros(0))
     if terminal:
         try:
@@ -346,7 +348,7 @@ def _tube_core(system, noise, constraints, Q, R, N, rule, inputs, L, bound, tau_
                                 lambda i: umargin[i] if i is not None else ubeta_tail))
         except EmptyTerminalSet:
             raise InputError("controller.disturbance_bound", "the dual-mode terminal set (4.5) is empty for this "
-                             "disturbance bound") from None
+                             "disturbance bound (reduce it, or change the tube gain with controller.gain_R)") from None
     return dict(A=system.A.copy(), B=system.B.copy(), Bw=system.Bw.copy(), Q=Q, R=R, N=N, K=K, P=P, w_bounds=wb,
                 tightening=rule, inputs=inputs, terminal_horizon=L, state_rows=Gs, state_bounds=hs, state_p=ps,
                 state_tau=tau, state_margin=margin[: N + 1].copy(), state_beta_bar=tau + beta_tail, state_source=srcs,
