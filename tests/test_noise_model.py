@@ -52,3 +52,25 @@ def test_hautus_stabilisability():
     assert not LinearSystem([[1.2, 0], [0, 0.5]], [[0.0], [1.0]]).is_stabilisable()
     with pytest.raises(ValueError, match="^B: must have 2 row"):
         LinearSystem([[1.0, 0], [0, 1.0]], [[1.0]])
+
+
+def test_a_python_control_state_space_is_a_linear_system():
+    control = pytest.importorskip("control")
+    import stochmpc as sm
+
+    A, B = [[1.6, 1.1], [-0.7, 1.2]], [[1.0], [1.0]]
+    ss = control.ss(A, B, [[1.0, 0.0]], [[0.0]], 0.5)
+    plant = sm.as_linear_system(ss)
+    assert plant.dt == 0.5 and plant.C.shape == (1, 2)
+    noise = sm.make_noise("uniform", cov=np.eye(2) / 144)
+    cons = [sm.ChanceConstraint("state", a=[1.0, 0.1364], b=0.5, p=0.2)]
+    ours = sm.design_psmpc(sm.LinearSystem(A, B), noise, cons, Q=1.0, R=1.0, N=5)
+    theirs = sm.design_psmpc(ss, noise, cons, Q=1.0, R=1.0, N=5)
+    np.testing.assert_array_equal(ours.K, theirs.K)
+    np.testing.assert_array_equal(ours.terminal_H, theirs.terminal_H)
+    with pytest.raises(ValueError, match="^system: is a continuous-time"):
+        sm.design_nominal(control.ss(A, B, [[1.0, 0.0]], [[0.0]]), cons, 1.0, 1.0, 5)
+    with pytest.raises(ValueError, match="^system.D: direct feedthrough"):
+        sm.as_linear_system(control.ss(A, B, [[1.0, 0.0]], [[1.0]], 0.5))
+    with pytest.raises(ValueError, match="^system: must be a LinearSystem or a discrete-time python-control"):
+        sm.design_nominal("plant", cons, 1.0, 1.0, 5)

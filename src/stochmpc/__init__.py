@@ -32,7 +32,7 @@ from .design import (
     design_tsmpc,
 )
 from .design.distributed import DPSMPCDesign, design_dpsmpc
-from .model import LinearSystem, Preview, lqr_gain
+from .model import LinearSystem, Preview, as_linear_system, lqr_gain
 from .network import BlockNoise, Coupling, Network, Subsystem
 from .noise import (
     EmpiricalNoise,
@@ -50,7 +50,7 @@ from .sim.network import NetworkScenario, Router, simulate_network
 __version__ = "0.1.0"
 
 __all__ = [
-    "LinearSystem", "lqr_gain", "make_noise", "GaussianNoise", "TruncatedGaussianNoise", "UniformNoise",
+    "LinearSystem", "as_linear_system", "lqr_gain", "make_noise", "GaussianNoise", "TruncatedGaussianNoise", "UniformNoise",
     "TriangularNoise", "StudentTNoise", "EmpiricalNoise", "ChanceConstraint", "box_constraints",
     "Polytope", "maximal_positive_invariant", "mrpi_outer_approximation",
     "PSMPCDesign", "design_psmpc", "FixedGainPSMPC", "OptimisedGainPSMPC", "make_psmpc_controller",

@@ -22,12 +22,15 @@ class LinearSystem:
         Noise input matrix (n x n_w); identity of size n by default.
     C : array_like, optional
         Output matrix (p x n), needed by output constraints and output-feedback methods.
+    dt : float, optional
+        Sample time (kept from a python-control ``StateSpace``; informative only).
     """
 
     A: np.ndarray
     B: np.ndarray
     Bw: np.ndarray | None = None
     C: np.ndarray | None = None
+    dt: float | None = None
 
     def __post_init__(self):
         A = as_matrix("A", self.A)
@@ -37,6 +40,10 @@ class LinearSystem:
         B = as_matrix("B", self.B, n, None)
         Bw = np.eye(n) if self.Bw is None else as_matrix("Bw", self.Bw, n, None)
         C = None if self.C is None else as_matrix("C", self.C, None, n)
+        if self.dt is not None:
+            from ._checks import as_scalar
+
+            object.__setattr__(self, "dt", as_scalar("dt", self.dt, positive=True))
         for k, v in {"A": A, "B": B, "Bw": Bw, "C": C}.items():
             if v is not None:
                 v.setflags(write=False)
@@ -75,6 +82,39 @@ class LinearSystem:
         """Raise ``ValueError`` naming ``B`` when (A, B) is not stabilisable."""
         if not self.is_stabilisable():
             raise InputError("B", "(A, B) is not stabilisable: an unstable mode is not reachable from the input")
+
+
+def as_linear_system(system, name: str = "system") -> LinearSystem:
+    """A :class:`LinearSystem`, or a discrete-time python-control ``StateSpace`` turned into one (dt kept).
+
+    python-control is not a dependency: any object with ``A, B, C, D`` and a sample time ``dt`` is taken.
+    A continuous-time system (dt = 0) is refused, and so is direct feedthrough (outputs here are y = C x).
+    """
+    if isinstance(system, LinearSystem):
+        return system
+    if not all(hasattr(system, k) for k in ("A", "B", "C", "D", "dt")):
+        raise InputError(name, "must be a LinearSystem or a discrete-time python-control StateSpace")
+    dt = system.dt
+    if dt is None or dt is False or (not isinstance(dt, bool) and float(dt) == 0.0):
+        raise InputError(name, "is a continuous-time (or timebase-free) StateSpace: discretise it first, e.g. "
+                         "control.c2d(sys, Ts), or give dt")
+    D = np.asarray(system.D, dtype=float)
+    if D.size and np.any(D):
+        raise InputError(f"{name}.D", "direct feedthrough (D != 0) is not supported: outputs are y = C x")
+    C = np.asarray(system.C, dtype=float)
+    return LinearSystem(np.asarray(system.A, dtype=float), np.asarray(system.B, dtype=float),
+                        C=C if C.size else None, dt=None if dt is True else float(dt))
+
+
+def accepts_state_space(design):
+    """Let a design function take a python-control ``StateSpace`` wherever it takes a ``LinearSystem``."""
+    import functools
+
+    @functools.wraps(design)
+    def wrapper(system, *args, **kwargs):
+        return design(as_linear_system(system), *args, **kwargs)
+
+    return wrapper
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -15,7 +15,7 @@ import numpy as np
 
 from .._checks import InputError, as_int, as_scalar, weight_matrix
 from ..constraints import ChanceConstraint, check_dimensions
-from ..model import LinearSystem, lqr_gain
+from ..model import LinearSystem, accepts_state_space, lqr_gain
 from .io import PersistentDesign
 
 
@@ -48,6 +48,7 @@ class NominalDesign(PersistentDesign):
     __str__ = summary
 
 
+@accepts_state_space
 def design_nominal(system: LinearSystem, constraints: list[ChanceConstraint], Q, R, N: int,
                    penalty: float = 1e4) -> NominalDesign:
     """Design certainty-equivalent MPC: the p of each constraint is ignored (no tightening)."""

@@ -31,7 +31,7 @@ import scipy.linalg as sla
 from .._checks import InputError, as_int, as_scalar, weight_matrix
 from ..chance.ffunc import f_factor
 from ..constraints import ChanceConstraint, check_dimensions
-from ..model import LinearSystem, lqr_gain, spectral_radius
+from ..model import LinearSystem, accepts_state_space, lqr_gain, spectral_radius
 from ..noise import GaussianNoise, NoiseModel
 from .psmpc import PSMPCDesign, _as_table, _split_constraints, _table_length, _terminal_set
 
@@ -115,6 +115,7 @@ def _lyap(M, Qm):
     return 0.5 * (X + X.T)
 
 
+@accepts_state_space
 def design_psmpc_of(system: LinearSystem, noise: NoiseModel, measurement_noise: NoiseModel,
                     constraints: list[ChanceConstraint], Q, R, N: int, tightening: str = "gaussian",
                     terminal_noise_scale: float = 1.0, Q_L=None,
@@ -370,6 +371,7 @@ def sigma_d_step(A, B, Bw, C, K, L, W, V, S11, S22):
     return S11n, S22n
 
 
+@accepts_state_space
 def design_psmpc_of_lmi(system: LinearSystem, noise: NoiseModel, measurement_noise: NoiseModel,
                         constraints: list[ChanceConstraint], Q, R, N: int, tightening: str = "gaussian",
                         epsilon: float = 0.2, terminal_noise_scale: float = 1.0, Q_L=None) -> OutputFeedbackDesign:

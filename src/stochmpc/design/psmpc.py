@@ -38,7 +38,7 @@ from ..chance.ffunc import f_factor
 from ..chance.quantile import cumulative_quantiles
 from ..chance.tightening import linearised_bound
 from ..constraints import ChanceConstraint, check_dimensions
-from ..model import LinearSystem, lqr_gain, lyapunov_cost, spectral_radius, stationary_covariance
+from ..model import LinearSystem, accepts_state_space, lqr_gain, lyapunov_cost, spectral_radius, stationary_covariance
 from ..noise import NoiseModel, make_noise
 from ..sets import EmptyTerminalSet, Polytope, maximal_positive_invariant
 from .io import PersistentDesign
@@ -272,6 +272,7 @@ def _terminal_set(Phi, K, state_rows, state_rhs_terminal, input_rows, input_rhs_
                          "no terminal set; allow a larger p, reduce the noise, or change Q/R") from None
 
 
+@accepts_state_space
 def design_psmpc(system: LinearSystem, noise: NoiseModel, constraints: list[ChanceConstraint], Q, R, N: int,
                  variant: str = "fixed", tightening: str = "gaussian", epsilon: float = 0.2,
                  terminal_noise_scale: float = 1.0, K=None, terminal_inputs: bool = True,

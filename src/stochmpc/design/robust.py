@@ -14,7 +14,7 @@ import numpy as np
 
 from .._checks import InputError, as_int, as_vector, weight_matrix
 from ..constraints import ChanceConstraint, check_dimensions
-from ..model import LinearSystem, lqr_gain
+from ..model import LinearSystem, accepts_state_space, lqr_gain
 from ..noise import NoiseModel
 from ..sets import EmptyTerminalSet, Polytope, maximal_robust_positive_invariant
 from .io import PersistentDesign
@@ -67,6 +67,7 @@ def disturbance_bounds(noise: NoiseModel, bound=None) -> np.ndarray:
     return b
 
 
+@accepts_state_space
 def design_robust(system: LinearSystem, noise: NoiseModel, constraints: list[ChanceConstraint], Q, R, N: int,
                   bound=None) -> RobustDesign:
     """Design robust MPC with affine disturbance feedback; the p of each constraint is ignored (p = 0)."""

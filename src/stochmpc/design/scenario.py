@@ -14,7 +14,7 @@ import numpy as np
 from .._checks import InputError, as_int, as_scalar, weight_matrix
 from ..chance.scenario import scenario_sample_size
 from ..constraints import ChanceConstraint, check_dimensions
-from ..model import LinearSystem, lqr_gain
+from ..model import LinearSystem, accepts_state_space, lqr_gain
 from ..noise import NoiseModel
 from .io import PersistentDesign
 
@@ -52,6 +52,7 @@ class ScenarioDesign(PersistentDesign):
     __str__ = summary
 
 
+@accepts_state_space
 def design_scenario(system: LinearSystem, noise: NoiseModel, constraints: list[ChanceConstraint], Q, R, N: int,
                     confidence: float = 1e-6, removed: int = 0) -> ScenarioDesign:
     """Design s-SMPC; the smallest p among the state/output constraints sets the sample size."""

@@ -44,7 +44,7 @@ from .._checks import InputError, as_int, as_scalar, weight_matrix
 from ..chance.quantile import LatticeSum
 from ..chance.tightening import quantile_terms, tightening
 from ..constraints import ChanceConstraint, check_dimensions
-from ..model import LinearSystem, lqr_gain, lyapunov_cost, spectral_radius
+from ..model import LinearSystem, accepts_state_space, lqr_gain, lyapunov_cost, spectral_radius
 from ..noise import NoiseModel, NormalLaw
 from ..sets import EmptyTerminalSet, Polytope, maximal_robust_positive_invariant
 from .io import PersistentDesign
@@ -357,6 +357,7 @@ def _tube_core(system, noise, constraints, Q, R, N, rule, inputs, L, bound, tau_
 
 
 # ---------------------------------------------------------------------------------------------- designs
+@accepts_state_space
 def design_tsmpc(system: LinearSystem, noise: NoiseModel, constraints: list[ChanceConstraint], Q, R, N: int,
                  tightening: str = "quantile", bound=None, inputs: str = "robust",
                  terminal_horizon: int = 10, terminal: bool = True, gain_R=None) -> TubeDesign:
@@ -390,6 +391,7 @@ def design_tsmpc(system: LinearSystem, noise: NoiseModel, constraints: list[Chan
                                    terminal=terminal, gain_R=gain_R))
 
 
+@accepts_state_space
 def design_avsmpc(system: LinearSystem, noise: NoiseModel, constraints: list[ChanceConstraint], Q, R, N: int,
                   tightening: str = "quantile", bound=None, inputs: str = "robust", terminal_horizon: int = 10,
                   loss: str = "indicator", floor=None, cap: float = 1.0, forgetting: float = 1.0,

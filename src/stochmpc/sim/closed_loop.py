@@ -10,7 +10,7 @@ import numpy as np
 
 from ..constraints import ChanceConstraint
 from ..control.base import Controller
-from ..model import LinearSystem, Preview
+from ..model import LinearSystem, Preview, as_linear_system
 from ..noise import NoiseModel
 
 # a value within the solvers' feasibility tolerance of its bound counts as satisfied: an input the
@@ -37,6 +37,9 @@ class Scenario:
     constraints_from: int = 0
     measurement_noise: NoiseModel | None = None
     preview: Preview | None = None     # known offsets (forecasts) and time-varying bounds
+
+    def __post_init__(self):
+        object.__setattr__(self, "system", as_linear_system(self.system, "system"))
 
     def run(self, seed: np.random.SeedSequence, keep_trajectory: bool = False) -> RunRecord:
         """One closed loop (what a Monte Carlo batch calls; a network scenario has its own)."""
