@@ -10,8 +10,27 @@ import scipy.linalg as sla
 from ._checks import InputError, as_matrix
 
 
+class Dimensions:
+    """n, m and n_w of anything holding A, B and Bw (plants, subsystems, designs)."""
+
+    @property
+    def n(self) -> int:
+        """State dimension."""
+        return self.A.shape[0]
+
+    @property
+    def m(self) -> int:
+        """Input dimension."""
+        return self.B.shape[1]
+
+    @property
+    def nw(self) -> int:
+        """Noise dimension."""
+        return self.Bw.shape[1]
+
+
 @dataclass(frozen=True, eq=False)
-class LinearSystem:
+class LinearSystem(Dimensions):
     """Discrete-time linear system (3.1) with additive noise.
 
     Parameters
@@ -49,20 +68,6 @@ class LinearSystem:
                 v.setflags(write=False)
             object.__setattr__(self, k, v)
 
-    @property
-    def n(self) -> int:
-        """State dimension."""
-        return self.A.shape[0]
-
-    @property
-    def m(self) -> int:
-        """Input dimension."""
-        return self.B.shape[1]
-
-    @property
-    def nw(self) -> int:
-        """Noise dimension."""
-        return self.Bw.shape[1]
 
     def step(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
         """One step of (3.1)."""

@@ -17,12 +17,12 @@ import scipy.sparse as sp
 
 from ._checks import InputError, as_matrix
 from .constraints import ChanceConstraint
-from .model import LinearSystem
+from .model import Dimensions, LinearSystem
 from .noise import NoiseModel
 
 
 @dataclass(frozen=True, eq=False)
-class Subsystem:
+class Subsystem(Dimensions):
     """One agent's plant: A_ii, B_i, Bw_i of (6.1), its noise law W_i and its local chance constraints (6.2).
 
     Parameters
@@ -70,17 +70,6 @@ class Subsystem:
         """The decoupled local model (A_ii, B_i, Bw_i): the nominal dynamics (6.5)."""
         return LinearSystem(self.A, self.B, self.Bw)
 
-    @property
-    def n(self) -> int:
-        return self.A.shape[0]
-
-    @property
-    def m(self) -> int:
-        return self.B.shape[1]
-
-    @property
-    def nw(self) -> int:
-        return self.Bw.shape[1]
 
 
 @dataclass(frozen=True, eq=False)

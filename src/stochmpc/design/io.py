@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 
 from .._checks import InputError
+from ..model import Dimensions
 
 
-class PersistentDesign:
+class PersistentDesign(Dimensions):
     """Mixin for frozen dataclass designs: read-only arrays, ``to_dict``/``from_dict``, ``save``/``load``.
 
     Subclasses set ``FORMAT`` (a document tag), ``SCALAR_FIELDS`` (fields kept as they are) and
@@ -23,21 +24,6 @@ class PersistentDesign:
     SCALAR_FIELDS: tuple = ()
     JSON_FIELDS: tuple = ()
     ROW_FIELDS: dict = {"state_rows": "n", "input_rows": "m"}   # 2-D row tables and their width
-
-    @property
-    def n(self) -> int:
-        """State dimension."""
-        return self.A.shape[0]
-
-    @property
-    def m(self) -> int:
-        """Input dimension."""
-        return self.B.shape[1]
-
-    @property
-    def nw(self) -> int:
-        """Noise dimension."""
-        return self.Bw.shape[1]
 
     def __post_init__(self):
         for f in fields(self):
