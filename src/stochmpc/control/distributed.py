@@ -134,7 +134,6 @@ class DPSMPCAgent:
         # a state row implied by the X_hat_0 box at its tightest value (X~ = X_bar) is implied at
         # every t (X~_t <= X_bar): it is left out of the QP, which keeps it small
         keep = np.abs(d.state_rows) @ d.x_hat0 > d.state_rhs(d.Xbar) - 1e-12
-        self._keep_state = keep
         srows_kept = d.state_rows[keep]
         nr, ns = srows_kept.shape[0], d.input_rows.shape[0]
         eye = np.eye(n)
@@ -163,7 +162,6 @@ class DPSMPCAgent:
         self._H2, self._G2 = H2, G2
         self._nv = nv
         self._K = d.K
-        self._pred = pred
         self._terminal_h = d.terminal_h
         # the bound (6.13) and the rows it tightens, (6.15)/(6.16) with (6.22), as linear maps on the packed
         # upper triangle of X~ (what the messages carry): no matrix is unpacked on-line
@@ -198,7 +196,7 @@ class DPSMPCAgent:
     def reset(self) -> None:
         d = self.design
         self.t = 0
-        self._qp1 = ParametricQP(self._H, self._Gv[self._s1_rows])
+        self._qp1 = ParametricQP(self._H, self._G1)
         self._qp2 = ParametricQP(self._H2, self._G2)
         self._window = [np.asarray(pack_symmetric(X)) for X in d.Xtilde0]   # tri(X~_t) .. tri(X~_{t+N-1})
         # one buffer: the rows of (6.29d)-(6.29f) (b, shared by S1 and S2), then S2's two box rows of (6.29b)
