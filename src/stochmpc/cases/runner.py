@@ -49,13 +49,9 @@ def scenario_for(case: Case, method: str, steps: int | None = None, actors=None)
 
 def network_scenario(case: Case, m, steps: int, actors=None):
     """(design, NetworkScenario) of a distributed method on a network case."""
-    import time
-
     import scipy.sparse as sp
 
-    t0 = time.perf_counter()
     design, factories = m.build(case)
-    design_s = time.perf_counter() - t0
     net = case.network.network
     cons, owner = [], []
     for i, a in enumerate(net.agents):
@@ -65,7 +61,6 @@ def network_scenario(case: Case, m, steps: int, actors=None):
     sc = NetworkScenario(net, factories, case.network.x0, steps, sp.block_diag(case.network.Q, format="csr"),
                          sp.block_diag(case.network.R, format="csr"), tuple(cons), tuple(owner),
                          case.simulation.constraints_from, net.collective_noise(), actors)
-    object.__setattr__(design, "_wall_design_s", design_s)
     return design, sc
 
 

@@ -54,41 +54,31 @@ class Message(NamedTuple):
 _TRIU: dict = {}
 
 
-def _triu(n: int):
+def _triu(n: int) -> np.ndarray:
+    """Flat indices of the upper triangle of an n x n matrix, row by row (cached)."""
     idx = _TRIU.get(n)
     if idx is None:
         iu = np.triu_indices(n)
-        flat_upper = iu[0] * n + iu[1]
-        flat_lower = iu[1] * n + iu[0]
-        idx = _TRIU[n] = (flat_upper, flat_lower)
+        idx = _TRIU[n] = iu[0] * n + iu[1]
     return idx
 
 
 def pack_symmetric(X: np.ndarray) -> tuple:
     """The upper triangle of a symmetric matrix, row by row, as plain floats."""
-    return tuple(X.ravel()[_triu(X.shape[0])[0]].tolist())
-
-
-def unpack_symmetric(values, n: int) -> np.ndarray:
-    up, lo = _triu(n)
-    X = np.empty(n * n)
-    X[up] = values
-    X[lo] = values
-    return X.reshape(n, n)
+    return tuple(X.ravel()[_triu(X.shape[0])].tolist())
 
 
 def triangle_map(C: np.ndarray) -> np.ndarray:
     """The matrix of X -> C X C' on packed upper triangles (X symmetric n_j x n_j, result n_i x n_i)."""
     nj = C.shape[1]
-    up, _ = _triu(nj)
     cols = []
-    for k in up:
+    for k in _triu(nj):
         E = np.zeros(nj * nj)
         E[k] = 1.0
         E = E.reshape(nj, nj)
         E = E + E.T - np.diag(np.diag(E))          # the symmetric matrix of one triangle entry
         cols.append(pack_symmetric(C @ E @ C.T))
-    return np.array(cols).T.reshape(-1, len(up))
+    return np.array(cols).T.reshape(-1, len(_triu(nj)))
 
 
 def quadratic_features(rows: np.ndarray) -> np.ndarray:
@@ -153,7 +143,7 @@ class DPSMPCAgent:
         s1_rows = np.flatnonzero(np.abs(Gv).max(axis=1) > 0)
         x_rows = np.setdiff1d(np.arange(Gv.shape[0]), s1_rows)
         self._s1_rows, self._x_rows = s1_rows, x_rows
-        self._Gv, self._Gx = Gv, Gx
+        self._Gx = Gx
         self._H, self._F, self._Y = H, Fc, Y
         # S2: z = (v, x_hat_0), plus x_t - x_hat_0 in Z (6.29b)
         nv = N * m

@@ -154,14 +154,6 @@ class AgentDesign(PersistentDesign):
         """The scaled blocks sqrt(c_ij) A_ij, one per neighbour."""
         return [np.asarray(c, dtype=float).reshape(self.n, -1) for c in self.coupling_blocks]
 
-    def next_bound(self, X_own: np.ndarray, X_neighbours: list[np.ndarray]) -> np.ndarray:
-        """One step of (6.13) (with the count of Lemma 5's proof): X~_i at t+1 from X~ at t."""
-        F = np.sqrt(self.self_weight) * self.F
-        out = F @ X_own @ F.T + self.G
-        for C, Xj in zip(self.couplings(), X_neighbours):
-            out += C @ Xj @ C.T
-        return 0.5 * (out + out.T)
-
     def state_rhs(self, X: np.ndarray) -> np.ndarray:
         """Right-hand sides of X_hat (6.22): x^max - f sqrt(b' X b) (6.15) - h_Z(b)."""
         sd = np.sqrt(np.maximum(np.einsum("ri,ij,rj->r", self.state_rows, X, self.state_rows), 0.0))
