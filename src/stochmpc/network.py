@@ -255,3 +255,252 @@ class BlockNoise(NoiseModel):
 
     def to_dict(self):
         return {"distribution": "block", "parts": [p.to_dict() for p in self.parts]}
+
+
+# ---------------------------------------------------------------------- Chapter 7: interaction-oriented models
+@dataclass(frozen=True, eq=False)
+class TrackingSubsystem(Dimensions):
+    """Subsystem i of the interaction-oriented model (7.1), with box constraints X_i, U_i.
+
+    x+ = A x + B u + E s (7.1a), y = C x (7.1b), z = Cz x + Dz u (7.1c); the coupling input s is
+    sum_j L_ij z_j (7.2). ``E`` has as many columns as the agent's coupling inputs (0 when nothing
+    enters it); ``Cz``/``Dz`` as many rows as its coupling outputs.
+    """
+
+    name: str
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    x_lower: np.ndarray
+    x_upper: np.ndarray
+    u_lower: np.ndarray
+    u_upper: np.ndarray
+    Cz: np.ndarray | None = None
+    Dz: np.ndarray | None = None
+    E: np.ndarray | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise InputError("name", "must be a non-empty string")
+        A = as_matrix("A", self.A)
+        n = A.shape[0]
+        if A.shape != (n, n):
+            raise InputError("A", f"must be square, is {A.shape[0]}x{A.shape[1]}")
+        B = as_matrix("B", self.B, n)
+        m = B.shape[1]
+        C = as_matrix("C", self.C, None, n)
+        if C.shape[0] > m:
+            raise InputError("C", f"has {C.shape[0]} outputs for {m} inputs: (7.1b) needs p_i <= m_i")
+        Cz = as_matrix("Cz", C if self.Cz is None else self.Cz, None, n)
+        Dz = as_matrix("Dz", np.zeros((Cz.shape[0], m)) if self.Dz is None else self.Dz, Cz.shape[0], m)
+        E = as_matrix("E", np.zeros((n, 0)) if self.E is None else self.E, n)
+        lo = {}
+        for key, size in (("x", n), ("u", m)):
+            low = np.asarray(getattr(self, f"{key}_lower"), dtype=float).reshape(-1)
+            up = np.asarray(getattr(self, f"{key}_upper"), dtype=float).reshape(-1)
+            for side, v in (("lower", low), ("upper", up)):
+                if v.size != size:
+                    raise InputError(f"{key}_{side}", f"must have {size} entries, has {v.size}")
+                if np.isnan(v).any():
+                    raise InputError(f"{key}_{side}", "must not be NaN")
+            if np.any(low >= up):
+                raise InputError(f"{key}_lower", f"must lie below {key}_upper in every entry")
+            lo[key] = (low, up)
+        for k, v in (("A", A), ("B", B), ("C", C), ("Cz", Cz), ("Dz", Dz), ("E", E),
+                     ("x_lower", lo["x"][0]), ("x_upper", lo["x"][1]), ("u_lower", lo["u"][0]),
+                     ("u_upper", lo["u"][1])):
+            v.setflags(write=False)
+            object.__setattr__(self, k, v)
+
+    @property
+    def p(self) -> int:
+        return self.C.shape[0]
+
+    @property
+    def nz(self) -> int:
+        return self.Cz.shape[0]
+
+    @property
+    def ns(self) -> int:
+        return self.E.shape[1]
+
+
+@dataclass(frozen=True, eq=False)
+class OutputCoupling:
+    """L_ij of (7.2): the coupling output z_j of ``source`` entering the coupling input s_i of ``target``."""
+
+    target: str
+    source: str
+    L: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class CouplingConstraint:
+    """One coupling output constraint (7.3): sum_j H[j] y_j <= l over the agents of ``H`` (S_h)."""
+
+    H: dict          # agent name -> row H_h^[j] (p_j,)
+    l: float
+    name: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class CollisionPair:
+    """Keep the discs of two agents (robots, outputs = positions) apart: ||y_i - y_j|| >= r_i + r_j.
+
+    The non-convex constraint enters as a coupling constraint (7.3) whose row is the tangent half-plane of
+    Fig. 7.4, renewed every step (see :mod:`stochmpc.control.tracking`).
+    """
+
+    first: str
+    second: str
+
+
+@dataclass(frozen=True, eq=False)
+class InteractionNetwork:
+    """M subsystems (7.1) coupled through (7.2), with coupling constraints (7.3); the collective model (7.5).
+
+    ``radii`` (agent name -> disc radius) and ``pairs`` describe robots whose outputs are positions.
+    """
+
+    agents: tuple[TrackingSubsystem, ...]
+    couplings: tuple[OutputCoupling, ...] = ()
+    constraints: tuple[CouplingConstraint, ...] = ()
+    pairs: tuple[CollisionPair, ...] = ()
+    radii: dict | None = None
+
+    def __post_init__(self):
+        agents = tuple(self.agents)
+        if not agents:
+            raise InputError("agents", "a network needs at least one agent")
+        index = {}
+        for k, a in enumerate(agents):
+            if a.name in index:
+                raise InputError(f"agents[{k}].name", f"duplicate agent name {a.name!r}")
+            index[a.name] = k
+
+        def agent(where, name):
+            if name not in index:
+                raise InputError(where, f"unknown agent {name!r}; agents: {', '.join(index)}")
+            return index[name]
+
+        L = {}
+        for k, c in enumerate(self.couplings):
+            i, j = agent(f"couplings[{k}].to", c.target), agent(f"couplings[{k}].from", c.source)
+            if i == j:
+                raise InputError(f"couplings[{k}].from", "a coupling joins two different agents")
+            if (i, j) in L:
+                raise InputError(f"couplings[{k}]", f"a second coupling from {c.source!r} to {c.target!r}")
+            Lij = as_matrix(f"couplings[{k}].L", c.L, agents[i].ns, agents[j].nz)
+            if np.any(Lij):
+                Lij.setflags(write=False)
+                L[(i, j)] = Lij
+        cons = []
+        for k, c in enumerate(self.constraints):
+            if not isinstance(c.H, dict) or len(c.H) < 1:
+                raise InputError(f"constraints[{k}].H", "give one row per agent the constraint involves")
+            rows = {}
+            for name, row in c.H.items():
+                j = agent(f"constraints[{k}].H", name)
+                r = np.asarray(row, dtype=float).reshape(-1)
+                if r.size != agents[j].p or not np.all(np.isfinite(r)):
+                    raise InputError(f"constraints[{k}].H", f"the row of {name!r} must have {agents[j].p} finite "
+                                     f"entries (its outputs), has {r.size}")
+                if np.any(r):
+                    rows[j] = r
+            l_h = float(c.l)
+            if not np.isfinite(l_h):
+                raise InputError(f"constraints[{k}].l", "must be finite")
+            cons.append((rows, l_h, c.name or f"coupling {k}"))
+        pairs = []
+        for k, c in enumerate(self.pairs):
+            i, j = agent(f"pairs[{k}]", c.first), agent(f"pairs[{k}]", c.second)
+            if i == j or agents[i].p != 2 or agents[j].p != 2:
+                raise InputError(f"pairs[{k}]", "a collision pair joins two different agents with planar outputs")
+            pairs.append((min(i, j), max(i, j)))
+        radii = {}
+        if pairs:
+            for i in {a for p in pairs for a in p}:
+                r = (self.radii or {}).get(agents[i].name)
+                if r is None or not np.isfinite(r) or r <= 0:
+                    raise InputError(f"robots[{i}].radius", f"agent {agents[i].name!r}: a robot radius must be > 0")
+                radii[i] = float(r)
+        object.__setattr__(self, "agents", agents)
+        object.__setattr__(self, "_index", index)
+        object.__setattr__(self, "_L", L)
+        object.__setattr__(self, "_cons", cons)
+        object.__setattr__(self, "_pairs", sorted(set(pairs)))
+        object.__setattr__(self, "_radii", radii)
+
+    # ------------------------------------------------------------------ structure (7.2)-(7.4)
+    @property
+    def M(self) -> int:
+        return len(self.agents)
+
+    @property
+    def names(self) -> list[str]:
+        return [a.name for a in self.agents]
+
+    def index(self, name: str) -> int:
+        return self._index[name]
+
+    def L(self, i: int, j: int) -> np.ndarray | None:
+        return self._L.get((i, j))
+
+    def dynamic_neighbours(self, i: int) -> list[int]:
+        """N_i = {j : L_ij != 0} (7.2)."""
+        return sorted(j for (a, j) in self._L if a == i)
+
+    def dynamic_influenced(self, j: int) -> list[int]:
+        return sorted(i for (i, b) in self._L if b == j)
+
+    @property
+    def coupling_constraints(self) -> list[tuple[dict, float, str]]:
+        """(rows {j: H_h^[j]}, l_h, name) for h = 1..n_c; S_h is the set of keys (7.3)."""
+        return list(self._cons)
+
+    @property
+    def collision_pairs(self) -> list[tuple[int, int]]:
+        return list(self._pairs)
+
+    def radius(self, i: int) -> float:
+        return self._radii[i]
+
+    def constraint_neighbours(self, i: int) -> list[int]:
+        """Agents sharing a coupling constraint or a collision pair with i."""
+        out = {j for rows, _, _ in self._cons if i in rows for j in rows}
+        out |= {j for p in self._pairs if i in p for j in p}
+        out.discard(i)
+        return sorted(out)
+
+    def talks_to(self, j: int) -> list[int]:
+        """Everyone j sends to: its dynamic out-neighbours and its constraint neighbours."""
+        return sorted(set(self.dynamic_influenced(j)) | set(self.constraint_neighbours(j)))
+
+    def offsets(self, dim: str = "n") -> np.ndarray:
+        sizes = [getattr(a, dim) for a in self.agents]
+        return np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+
+    # ------------------------------------------------------------------ the collective model (7.5)
+    def block(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """(A_ij, B_ij): A_ii, B_ii on the diagonal, E_i L_ij Cz_j and E_i L_ij Dz_j off it."""
+        a = self.agents[i]
+        if i == j:
+            return a.A, a.B
+        L = self._L.get((i, j))
+        b = self.agents[j]
+        if L is None:
+            return np.zeros((a.n, b.n)), np.zeros((a.n, b.m))
+        return a.E @ L @ b.Cz, a.E @ L @ b.Dz
+
+    def collective(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A, B, C) of (7.5), dense."""
+        rows_A, rows_B = [], []
+        for i in range(self.M):
+            blocks = [self.block(i, j) for j in range(self.M)]
+            rows_A.append(np.hstack([b[0] for b in blocks]))
+            rows_B.append(np.hstack([b[1] for b in blocks]))
+        return np.vstack(rows_A), np.vstack(rows_B), sla.block_diag(*[a.C for a in self.agents])
+
+    def split(self, x: np.ndarray, dim: str = "n") -> list[np.ndarray]:
+        off = self.offsets(dim)
+        return [x[off[i]:off[i + 1]] for i in range(self.M)]

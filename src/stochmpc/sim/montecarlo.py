@@ -57,6 +57,7 @@ class BatchSummary:
     agent_time_max: float = 0.0
     messages: int = 0
     message_floats: int = 0
+    extras: list = field(default_factory=list)  # [(run index, small dict)]: per-run findings (collisions, goals)
 
 
 def _summarise(indices, records: list[RunRecord], keep: list[bool], joint_rows: np.ndarray) -> BatchSummary:
@@ -81,7 +82,13 @@ def _summarise(indices, records: list[RunRecord], keep: list[bool], joint_rows: 
         agent_time_hist=(None if agent_times is None
                          else np.bincount(np.searchsorted(TIME_BINS, agent_times), minlength=len(TIME_BINS) + 1)),
         agent_time_max=float(agent_times.max()) if agent_times is not None and agent_times.size else 0.0,
-        messages=int(sum(r.messages for r in records)), message_floats=int(sum(r.message_floats for r in records)))
+        messages=int(sum(r.messages for r in records)), message_floats=int(sum(r.message_floats for r in records)),
+        extras=[(int(i), _small(r.extras)) for i, r in zip(indices, records) if getattr(r, "extras", None) is not None])
+
+
+def _small(extras: dict) -> dict:
+    """The per-run findings that travel back (trajectories stay with the kept records)."""
+    return {k: v for k, v in extras.items() if not isinstance(v, np.ndarray) and v is not None or k == "deadlocks"}
 
 
 def run_seed(seed: int, k: int) -> np.random.SeedSequence:
@@ -119,6 +126,7 @@ class MonteCarloResult:
     agent_time_max: float = 0.0
     messages: int = 0
     message_floats: int = 0
+    extras: list = field(default_factory=list)    # per run (by index): the scenario's findings, if any
 
     @classmethod
     def empty(cls, scenario: Scenario, seed: int, runs: int) -> MonteCarloResult:
@@ -150,6 +158,11 @@ class MonteCarloResult:
             self.agent_time_max = max(self.agent_time_max, b.agent_time_max)
         self.messages += b.messages
         self.message_floats += b.message_floats
+        if b.extras:
+            if len(self.extras) < self.runs:
+                self.extras.extend([None] * (self.runs - len(self.extras)))
+            for i, e in b.extras:
+                self.extras[i] = e
 
     def constraint_rows(self) -> list[dict]:
         sc = self.scenario
