@@ -9,7 +9,8 @@ from .methods import METHODS, Method, get_method
 from .spec import Case, ControllerSpec, SimulationSpec, case_from_dict, load_case_file
 
 BUILTIN = ("double-integrator", "academic", "four-room", "building", "of-double-integrator", "four-tank",
-           "four-tank-unit-noise", "tank-chain-64", "tank-grid-1024")
+           "four-tank-unit-noise", "tank-chain-64", "tank-grid-1024", "four-tank-tracking", "unicycles-3",
+           "unicycles-swap")
 
 
 def builtin_table(name: str) -> dict:

@@ -6,6 +6,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 
+import numpy as np
+
 from .._checks import InputError
 from ..control.nominal import NominalMPC
 from ..control.output_feedback import OptimisedOutputFeedbackPSMPC, OutputFeedbackPSMPC
@@ -186,6 +188,28 @@ def _build_dpsmpc(case):
     return design, factories
 
 
+def _build_dpc(case):
+    """Chapter 7: the design once, centrally (§7.3 steps 1-4); one agent factory per subsystem, each with its
+    initial windows (the steady state of the initial outputs) and its own set-points."""
+    from ..control.tracking import DPCAgent
+    from ..design.tracking import design_dpc
+
+    if case.tracking is None:
+        raise InputError("method", "dpc tracks set-points of a network: it needs a [tracking] or [robots] case")
+    spec = case.tracking
+    design = design_dpc(spec.network, **spec.design)
+    y0 = spec.y0
+    for i, a in enumerate(design.agents):
+        yi = y0[sum(b.C.shape[0] for b in design.agents[:i]):][:a.C.shape[0]]
+        if np.any(yi < a.y_lower - 1e-9) or np.any(yi > a.y_upper + 1e-9):
+            raise InputError("simulation.x0", f"agent {a.name!r}: the initial output {np.round(yi, 4).tolist()} lies "
+                             f"outside Y_i = [{np.round(a.y_lower, 4).tolist()}, {np.round(a.y_upper, 4).tolist()}] "
+                             "(7.25b); Theorem 4 needs a feasible start")
+    start = design.start(y0)
+    factories = tuple(partial(DPCAgent, a, start[i], spec.setpoints[i]) for i, a in enumerate(design.agents))
+    return design, factories
+
+
 METHODS: dict[str, Method] = {
     "psmpc": Method("psmpc", "Ch. 3",
                     "state feedback; additive white noise with known covariance, any support; gains optimised "
@@ -237,6 +261,12 @@ METHODS: dict[str, Method] = {
                      "block-diagonal variance bound (6.13) exchanged with the neighbours, rectangular RPI box Z, "
                      "one QP pair per agent per step",
                      _build_dpsmpc, family="network"),
+    "dpc": Method("dpc", "Ch. 7 (7.29), (7.33)",
+                  "tracking case ([tracking]: interaction-oriented subsystems (7.1) with coupling inputs/outputs and "
+                  "coupling output constraints (7.3); [robots]: unicycles behind a linearising loop, collision pairs); "
+                  "no noise; robust tubes E_i against the couplings, boxes Z_i (Assumption 9), reference outputs "
+                  "rate-limited by epsilon (7.30) inside Y_i (7.31), the coupling split (7.28); two small QPs per agent",
+                  _build_dpc, family="tracking"),
 }
 
 

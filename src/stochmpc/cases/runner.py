@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+import numpy as np
+
 from .._checks import MAX_RUNS, MAX_STEPS, InputError, as_int
 from ..control.base import InfeasibleStart
 from ..sim import MonteCarloResult, Scenario, monte_carlo
@@ -30,6 +32,11 @@ def scenario_for(case: Case, method: str, steps: int | None = None, actors=None)
     case = case.for_method(method)
     sim = case.simulation
     steps = sim.steps if steps is None else as_int("--steps", steps, minimum=1, maximum=MAX_STEPS)
+    if (case.tracking is None) != (m.family != "tracking"):
+        raise InputError("--method", f"{method} does not run on case {case.name!r}: tracking cases ([tracking], "
+                         "[robots]) are run by dpc, and dpc runs only on them")
+    if m.family == "tracking":
+        return tracking_scenario(case, m, steps, actors)
     if m.family == "network":
         return network_scenario(case, m, steps, actors)
     if case.network is not None and not case.constraints:
@@ -64,6 +71,19 @@ def network_scenario(case: Case, m, steps: int, actors=None):
     return design, sc
 
 
+def tracking_scenario(case: Case, m, steps: int, actors=None):
+    """(design, TrackingScenario) of dpc on a tracking case; the nearest feasible set-points (7.39) from the design."""
+    from ..sim.tracking import TrackingScenario
+
+    design, factories = m.build(case)
+    spec = case.tracking
+    nearest = tuple(tuple((k, a.nearest_feasible(y)) for k, y in sps) for a, sps in zip(design.agents, spec.setpoints))
+    sc = TrackingScenario(spec.network, factories, spec.x0, steps, spec.setpoints, nearest, spec.plant, spec.tau,
+                          spec.substeps, spec.heading0, spec.v_min, spec.goal_tolerance, spec.deadlock_window,
+                          spec.deadlock_motion, case.simulation.constraints_from, actors)
+    return design, sc
+
+
 def run_case(case: Case, method: str | None = None, *, runs: int | None = None, steps: int | None = None,
              seed: int | None = None, workers: int | None = None, executor=None, progress: bool = False,
              keep_trajectories: int = 0, agents_on_dask=None) -> CaseRun:
@@ -87,7 +107,19 @@ def run_case(case: Case, method: str | None = None, *, runs: int | None = None, 
                          keep_trajectories=keep_trajectories)
     family = get_method(method).family
     doc = result.document(case.name, method, strategies=family in ("psmpc", "network"), softened=family == "nominal")
-    if case.network is not None:
+    if case.tracking is not None:
+        doc.update(tracking_fields(case, result, design, design_s))
+        doc["strategy_counts"] = None
+        net = case.tracking.network
+        members = [sorted(r) for r, _, _ in net.coupling_constraints] + [list(p) for p in net.collision_pairs]
+        k = 0
+        for row, c in zip(doc["constraints"], scenario.constraints):
+            if c.agent is not None:
+                row["agent"] = net.names[c.agent]
+            else:
+                row["agents"] = [net.names[j] for j in members[k]]
+                k += 1
+    elif case.network is not None:
         extra, agent_of = network_fields(case, result, design, family, design_s)
         doc.update(extra)
         for row, name in zip(doc["constraints"], agent_of):
@@ -117,6 +149,54 @@ def network_fields(case: Case, result: MonteCarloResult, design, family: str, de
            "theorem3": ({"trace_Xss": design.trace_Xss, "gain": design.gain, "variance_weights": design.variance_weights,
                          "nominal_set_scale": design.nominal_set_scale} if distributed else None)}
     return out, [net.names[i] for i in owner]
+
+
+def tracking_fields(case: Case, result: MonteCarloResult, design, design_s: float) -> dict:
+    """What a tracking run adds to the document (contract §6): goals, collisions, deadlocks, traffic, the design."""
+    from ..sim.stats import clopper_pearson
+
+    net = case.tracking.network
+    sc = result.scenario
+    steps = result.runs * sc.steps
+    extras = [e for e in result.extras if e is not None]
+    names = net.names
+    out = {"agents": names}
+    pairs = net.collision_pairs
+    if pairs:
+        rows = []
+        for k, (i, j) in enumerate(pairs):
+            hits = sum(bool(e["pair_collided"][k]) for e in extras)
+            lo, hi = clopper_pearson(hits, len(extras))
+            rows.append({"between": [names[i], names[j]], "p": 0.0, "collision_rate": hits / len(extras),
+                         "collision_rate_ci95": [lo, hi], "min_distance": min(e["pair_min"][k] for e in extras)})
+        out["collisions"] = rows
+    else:
+        out["collisions"] = None
+    out["goal_reached"] = {n: sum(e["goal_reached"][i] for e in extras) / len(extras) for i, n in enumerate(names)}
+    times = [[e["time_to_goal_s"][i] for e in extras] for i in range(len(names))]
+    out["time_to_goal_s"] = {n: (None if any(t is None for t in ts) else max(ts)) for n, ts in zip(names, times)}
+    dead = [dict(d, run=r) for r, e in enumerate(extras) for d in e["deadlocks"]]
+    out["deadlocks"] = {"runs_with_deadlock": sum(bool(e["deadlocks"]) for e in extras), "events": dead[:20]}
+
+    def quant(hist, maximum):
+        if hist is None or int(hist.sum()) == 0:
+            return None
+        return {"median": 1e3 * result.step_time_quantile(0.5, hist), "p95": 1e3 * result.step_time_quantile(0.95, hist),
+                "max": 1e3 * maximum}
+
+    out["agent_step_time_ms"] = quant(result.agent_time_hist, result.agent_time_max)
+    out["network_step_time_ms"] = quant(result.time_hist, result.time_max)
+    out["messages_per_step"] = result.messages / steps
+    out["message_floats_per_step"] = result.message_floats / steps
+    out["design_time_s"] = design_s
+    out["setpoints"] = [{"agent": names[i], "from_step": k, "setpoint": list(y),
+                         "nearest_feasible": np.asarray(f).tolist()}
+                        for i, (sps, near) in enumerate(zip(sc.setpoints, sc.nearest)) for (k, y), (_, f) in zip(sps, near)]
+    out["design"] = {"gain": design.gain, "rho_A_BK": design.rho_F, "rho_F_ii_max": design.rho_F_local,
+                     "rho_F_chi": design.rho_chi, "Z_share_of_coupling_error": design.small_gain,
+                     "Y": {a.name: [a.y_lower.tolist(), a.y_upper.tolist()] for a in design.agents},
+                     "pair_margin": {a.name: a.pair_margin.tolist() for a in design.agents if a.pair_margin.size}}
+    return out
 
 
 def _check_start_network(scenario) -> None:
@@ -167,6 +247,10 @@ def reference_rows(case: Case, runs: list[CaseRun]) -> list[dict]:
 
 def _check_start(scenario) -> None:
     """Fail early, as a user error, when the problem is infeasible at x0."""
+    from ..sim.tracking import TrackingScenario, check_start
+
+    if isinstance(scenario, TrackingScenario):
+        return check_start(scenario)
     if isinstance(scenario, NetworkScenario):
         return _check_start_network(scenario)
     ctrl = scenario.controller_factory()

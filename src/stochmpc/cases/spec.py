@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import scipy.linalg as sla
 
 from .._checks import (
     MAX_HORIZON,
@@ -36,7 +37,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 TOP_KEYS = {"name", "description", "section", "system", "noise", "measurement_noise", "constraints",
-            "controller", "simulation", "reference", "building", "network"}
+            "controller", "simulation", "reference", "building", "network", "tracking", "robots"}
 BUILDING_KEYS = {"days", "start_day", "p_comfort", "p_input"}
 REFERENCE_KEYS = {"method", "violation", "step_time_s", "constraints", "at_step", "source"}
 SYSTEM_KEYS = {"A", "B", "Bw", "C"}
@@ -131,6 +132,7 @@ class Case:
     method_controllers: dict = field(default_factory=dict, repr=False)   # [controller.overrides.<method>]
     network: object = None            # network cases: a cases.network.NetworkSpec (the collective case is the rest)
     constraint_agent: tuple = ()      # network cases: the agent index of every scalar constraint
+    tracking: object = None           # tracking cases (Chapter 7): a cases.tracking.TrackingSpec
 
     def for_method(self, method: str) -> Case:
         """The case as ``method`` sees it: its ``[controller.overrides.<method>]`` applied."""
@@ -399,6 +401,8 @@ def case_from_dict(data: dict, default_name: str = "case") -> Case:
     _unknown_keys(data, TOP_KEYS, "")
     if "network" in data:
         return _network_case(data, default_name)
+    if "tracking" in data or "robots" in data:
+        return _tracking_case(data, default_name)
     preview = None
     if "building" in data:
         data, preview = _expand_building(data)
@@ -464,6 +468,50 @@ def _network_case(data: dict, default_name: str) -> Case:
                 constraint_source=tuple(range(len(constraints))), controller=controller, simulation=simulation,
                 raw=data, reference=reference, method_controllers=overrides, network=spec,
                 constraint_agent=tuple(owner))
+
+
+TRACKING_CONTROLLER_KEYS = {"method", "horizon", "Q", "R", "T", "gamma", "epsilon", "reference_weight", "z_fraction",
+                            "terminal_share", "gain", "gain_R"}
+
+
+def _tracking_case(data: dict, default_name: str) -> Case:
+    """A ``[tracking]`` or ``[robots]`` case (Chapter 7): run by ``dpc``."""
+    from .tracking import design_options, parse_tracking
+
+    for key in ("system", "noise", "constraints", "measurement_noise", "building", "network"):
+        if key in data:
+            raise InputError(key, "a tracking case describes its plant in [tracking] or [robots]; remove it")
+    if "tracking" in data and "robots" in data:
+        raise InputError("robots", "give [tracking] or [robots], not both")
+    spec = parse_tracking(data)
+    net = spec.network
+    A, B, _ = net.collective()
+    system = LinearSystem(A, B)
+    ctrl = _table(data, "controller", required=False) or {}
+    _unknown_keys(ctrl, TRACKING_CONTROLLER_KEYS, "controller")
+    method = ctrl.get("method", "dpc")
+    if method != "dpc":
+        raise InputError("controller.method", f"a tracking case is run by 'dpc', got {method!r}")
+    horizon = as_int("controller.horizon", ctrl.get("horizon", 3), minimum=1, maximum=MAX_HORIZON)
+    gain = ctrl.get("gain", "auto")
+    if gain not in ("auto", "lq", "lmi"):
+        raise InputError("controller.gain", f"must be 'auto', 'lq' or 'lmi', got {gain!r}")
+    Q = [weight_matrix("controller.Q", ctrl.get("Q", 1.0), a.n, definite=True) for a in net.agents]
+    R = [weight_matrix("controller.R", ctrl.get("R", 1.0), a.m, definite=True) for a in net.agents]
+    options = {"T": ctrl.get("T", 1.0), **design_options(ctrl), "N": horizon, "gain": gain, "Q": Q, "R": R,
+               "tau": spec.tau, **spec.design}
+    spec = dataclasses.replace(spec, design=options)
+    controller = ControllerSpec(method="dpc", horizon=horizon, Q=sla.block_diag(*Q), R=sla.block_diag(*R))
+    sim_t = dict(_table(data, "simulation", required=False) or {})
+    sim_t.setdefault("runs", 1)
+    sim_t["x0"] = spec.x0.tolist()
+    simulation = _parse_simulation(sim_t, system)
+    name = data.get("name", default_name)
+    if not isinstance(name, str) or not name:
+        raise InputError("name", "must be a non-empty string")
+    return Case(name=name, description=str(data.get("description", "")), section=str(data.get("section", "")),
+                system=system, noise=None, constraints=(), constraint_source=(), controller=controller,
+                simulation=simulation, raw=data, tracking=spec)
 
 
 def _parse_reference(items, n_constraints: int, steps: int) -> tuple[Reference, ...]:

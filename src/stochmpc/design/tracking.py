@@ -683,13 +683,17 @@ def _output_boxes(net, Ks, Kchi, Fchi, G, off, offp, delta_chi, sigmas, tight):
                                        f"transients (Delta^chi, rate epsilon) alone exceed the {what} bounds; "
                                        "lower controller.epsilon")
     A_ub = np.array(A_ub)
-    # variables (lo, hi, w): hi - lo >= w * scale, maximise w + small total width
+    # variables (lo, hi, w): lo <= anchor <= hi, hi - lo >= w * scale, maximise w + small total width
     scale = np.concatenate([np.abs(a.C) @ (a.x_upper - a.x_lower) for a in net.agents])
     scale = np.where(scale > 0, scale, 1.0)
     A1 = np.hstack([A_ub, np.zeros((len(A_ub), 1))])
     A2 = np.hstack([np.eye(p), -np.eye(p), scale[:, None]])           # lo - hi + w scale <= 0
     cost = np.concatenate([np.ones(p) / scale, -np.ones(p) / scale, [-10.0]]) * 1.0
-    bounds = [(None, None)] * (2 * p) + [(0.0, None)]
+    # Y_i contains the working point 0 when the output's range over X_i does, else the range's centre
+    lo_y = np.concatenate([np.minimum(a.C, 0) @ a.x_upper + np.maximum(a.C, 0) @ a.x_lower for a in net.agents])
+    hi_y = np.concatenate([np.maximum(a.C, 0) @ a.x_upper + np.minimum(a.C, 0) @ a.x_lower for a in net.agents])
+    anchor = np.where((lo_y <= 0) & (hi_y >= 0), 0.0, 0.5 * (lo_y + hi_y))
+    bounds = [(None, float(c)) for c in anchor] + [(float(c), None) for c in anchor] + [(0.0, None)]
     res = linprog(cost, A_ub=np.vstack([A1, A2]), b_ub=np.concatenate([b_ub, np.zeros(p)]), bounds=bounds,
                   method="highs")
     if res.status != 0 or res.x[-1] <= 0:

@@ -1,0 +1,225 @@
+"""Tracking network cases (Chapter 7): ``[tracking]`` (interaction-oriented subsystems (7.1)-(7.4)) and ``[robots]``
+(a fleet of unicycles behind the linearising loop, expanded into (7.52) subsystems with pairwise collision rows).
+
+Every malformed value is an :class:`InputError` naming its field.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .._checks import InputError, as_int, as_scalar
+from ..network import CollisionPair, CouplingConstraint, InteractionNetwork, OutputCoupling, TrackingSubsystem
+
+TRACKING_KEYS = {"tau", "goal_tolerance", "deadlock_window_s", "deadlock_motion", "agents", "couplings", "constraints"}
+AGENT_KEYS = {"name", "A", "B", "C", "Cz", "Dz", "E", "x_lower", "x_upper", "u_lower", "u_upper", "x0", "setpoints"}
+ROBOT_KEYS = {"area", "tau", "radius", "v_max", "a_max", "substeps", "v_min", "goal_tolerance", "deadlock_window_s",
+              "deadlock_motion", "fleet", "pair_rotation"}
+FLEET_KEYS = {"name", "start", "goal", "heading", "radius", "setpoints"}
+DESIGN_KEYS = ("T", "gamma", "epsilon", "reference_weight", "z_fraction", "terminal_share", "gain_R")
+
+
+@dataclass(frozen=True, eq=False)
+class TrackingSpec:
+    """A parsed tracking case: the network, where it starts, its set-points, the plant and the detectors."""
+
+    network: InteractionNetwork
+    x0: np.ndarray
+    setpoints: tuple
+    plant: str = "linear"
+    tau: float = 1.0
+    substeps: int = 20
+    heading0: tuple = ()
+    v_min: float = 0.5
+    goal_tolerance: float = 1.0
+    deadlock_window: int = 10
+    deadlock_motion: float = 0.5
+    design: dict = field(default_factory=dict)
+    area: tuple | None = None
+
+    @property
+    def y0(self) -> np.ndarray:
+        _, _, C = self.network.collective()
+        return C @ self.x0
+
+
+def _mat(where, v):
+    try:
+        a = np.array(v, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(where, "must be a matrix of numbers (a list of rows)") from None
+    if a.ndim == 1:
+        a = a[None, :] if a.size else a.reshape(0, 0)
+    if a.ndim != 2 or not np.all(np.isfinite(a)) or np.abs(a).max(initial=0) > 1e100:
+        raise InputError(where, "must be a finite matrix of numbers (a list of rows)")
+    return a
+
+
+def _vec(where, v, size=None):
+    if isinstance(v, bool) or isinstance(v, str) or isinstance(v, dict):
+        raise InputError(where, "must be a list of numbers")
+    try:
+        a = np.array(v, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputError(where, "must be a list of numbers") from None
+    if not np.all(np.isfinite(a)) or np.abs(a).max(initial=0) > 1e100:
+        raise InputError(where, "must hold finite numbers")
+    if size is not None and a.size != size:
+        raise InputError(where, f"must have {size} entries, has {a.size}")
+    return a
+
+
+def _keys(t, allowed, where):
+    if not isinstance(t, dict):
+        raise InputError(where, "must be a table")
+    extra = sorted(set(t) - allowed)
+    if extra:
+        raise InputError(f"{where}.{extra[0]}", f"unknown key; allowed: {', '.join(sorted(allowed))}")
+
+
+def _prefixed(where, build):
+    try:
+        return build()
+    except InputError as err:
+        raise InputError(f"{where}.{err.where}", err.what) from None
+
+
+def _setpoints(where, items, p, steps_hint=None):
+    if not isinstance(items, list) or not items:
+        raise InputError(where, "give a list of {from = step, y = [...]} tables, the first from step 0")
+    out = []
+    for k, it in enumerate(items):
+        w = f"{where}[{k}]"
+        _keys(it, {"from", "y"}, w)
+        start = as_int(f"{w}.from", it.get("from", 0), minimum=0, maximum=10_000_000)
+        if "y" not in it:
+            raise InputError(f"{w}.y", "missing")
+        out.append((start, tuple(_vec(f"{w}.y", it["y"], p).tolist())))
+    if out[0][0] != 0 or any(b[0] <= a[0] for a, b in zip(out, out[1:])):
+        raise InputError(where, "the first set-point starts at step 0 and the steps increase")
+    return tuple(out)
+
+
+def parse_tracking(data: dict) -> TrackingSpec:
+    """``[tracking]`` or ``[robots]`` of a case document (the controller table gives the design's weights)."""
+    if "robots" in data:
+        return _parse_robots(data["robots"])
+    t = data["tracking"]
+    _keys(t, TRACKING_KEYS, "tracking")
+    items = t.get("agents")
+    if not isinstance(items, list) or not items:
+        raise InputError("tracking.agents", "give at least one [[tracking.agents]] table")
+    agents, x0, sps = [], [], []
+    for k, a in enumerate(items):
+        w = f"tracking.agents[{k}]"
+        _keys(a, AGENT_KEYS, w)
+        for key in ("name", "A", "B", "C", "x_lower", "x_upper", "u_lower", "u_upper"):
+            if key not in a:
+                raise InputError(f"{w}.{key}", "missing")
+        mats = {key: _mat(f"{w}.{key}", a[key]) for key in ("A", "B", "C", "Cz", "Dz", "E") if key in a}
+        vecs = {key: _vec(f"{w}.{key}", a[key]) for key in ("x_lower", "x_upper", "u_lower", "u_upper")}
+        sub = _prefixed(w, lambda a=a, mats=mats, vecs=vecs: TrackingSubsystem(a["name"], **mats, **vecs))
+        agents.append(sub)
+        x0.append(_vec(f"{w}.x0", a.get("x0", np.zeros(sub.n)), sub.n))
+        sps.append(_setpoints(f"{w}.setpoints", a.get("setpoints"), sub.p))
+    couplings = []
+    for k, c in enumerate(t.get("couplings", [])):
+        w = f"tracking.couplings[{k}]"
+        _keys(c, {"to", "from", "L"}, w)
+        if "L" not in c:
+            raise InputError(f"{w}.L", "missing")
+        couplings.append(OutputCoupling(str(c.get("to")), str(c.get("from")), _mat(f"{w}.L", c["L"])))
+    cons = []
+    for k, c in enumerate(t.get("constraints", [])):
+        w = f"tracking.constraints[{k}]"
+        _keys(c, {"H", "l", "name"}, w)
+        if not isinstance(c.get("H"), dict):
+            raise InputError(f"{w}.H", "must be a table {agent = [row]}")
+        cons.append(CouplingConstraint({str(n): _vec(f"{w}.H.{n}", r) for n, r in c["H"].items()},
+                                       as_scalar(f"{w}.l", c.get("l")), str(c.get("name", f"coupling {k}"))))
+    net = _prefixed("tracking", lambda: InteractionNetwork(tuple(agents), tuple(couplings), tuple(cons)))
+    tau = as_scalar("tracking.tau", t.get("tau", 1.0), positive=True)
+    return TrackingSpec(net, np.concatenate(x0), tuple(sps), "linear", tau,
+                        goal_tolerance=as_scalar("tracking.goal_tolerance", t.get("goal_tolerance", 0.02), positive=True),
+                        deadlock_window=max(1, int(round(as_scalar("tracking.deadlock_window_s",
+                                                                   t.get("deadlock_window_s", 20 * tau), positive=True) / tau))),
+                        deadlock_motion=as_scalar("tracking.deadlock_motion", t.get("deadlock_motion", 0.005), positive=True))
+
+
+def unicycle_model(tau: float):
+    """(A, B, C) of (7.52): two double integrators sampled at tau, outputs the position."""
+    A = np.array([[1, tau, 0, 0], [0, 1, 0, 0], [0, 0, 1, tau], [0, 0, 0, 1]], dtype=float)
+    B = np.array([[tau ** 2 / 2, 0], [tau, 0], [0, tau ** 2 / 2], [0, tau]], dtype=float)
+    C = np.array([[1, 0, 0, 0], [0, 0, 1, 0]], dtype=float)
+    return A, B, C
+
+
+def _parse_robots(r) -> TrackingSpec:
+    _keys(r, ROBOT_KEYS, "robots")
+    tau = as_scalar("robots.tau", r.get("tau", 0.5), positive=True)
+    area = _vec("robots.area", r.get("area", [130.0, 80.0]), 2)
+    if np.any(area <= 0):
+        raise InputError("robots.area", "width and height must be > 0")
+    v_max = as_scalar("robots.v_max", r.get("v_max", 8.0), positive=True)
+    a_max = as_scalar("robots.a_max", r.get("a_max", 10.0), positive=True)
+    radius = r.get("radius", 3.75)
+    fleet = r.get("fleet")
+    if not isinstance(fleet, list) or not fleet:
+        raise InputError("robots.fleet", "give at least one [[robots.fleet]] robot")
+    A, B, C = unicycle_model(tau)
+    agents, x0, sps, heads, radii, starts = [], [], [], [], {}, []
+    for k, f in enumerate(fleet):
+        w = f"robots.fleet[{k}]"
+        _keys(f, FLEET_KEYS, w)
+        name = f.get("name", f"r{k + 1}")
+        if not isinstance(name, str) or not name:
+            raise InputError(f"{w}.name", "must be a non-empty string")
+        rad = as_scalar(f"{w}.radius", f.get("radius", radius))
+        if rad <= 0:
+            raise InputError(f"{w}.radius", "a robot radius must be > 0")
+        start = _vec(f"{w}.start", f.get("start"), 2)
+        if "setpoints" in f:
+            sp = _setpoints(f"{w}.setpoints", f["setpoints"], 2)
+        else:
+            sp = ((0, tuple(_vec(f"{w}.goal", f.get("goal"), 2).tolist())),)
+        for pos, where in [(start, f"{w}.start")] + [(np.array(y), f"{w}.goal") for _, y in sp]:
+            if np.any(pos < rad) or np.any(pos > area - rad):
+                raise InputError(where, f"robot {name!r} (radius {rad:g}) must lie inside the {area[0]:g} x "
+                                 f"{area[1]:g} area")
+        for j, (other, orad) in enumerate(starts):
+            if np.hypot(*(start - other)) < rad + orad:
+                raise InputError(f"{w}.start", f"robot {name!r} overlaps robot {agents[j].name!r} at the start")
+        starts.append((start, rad))
+        lower = [rad, -v_max, rad, -v_max]
+        upper = [area[0] - rad, v_max, area[1] - rad, v_max]
+        agents.append(_prefixed(w, lambda name=name, lower=lower, upper=upper: TrackingSubsystem(
+            name, A, B, C, lower, upper, [-a_max, -a_max], [a_max, a_max])))
+        radii[name] = rad
+        x0.append([start[0], 0.0, start[1], 0.0])
+        sps.append(sp)
+        goal = np.array(sp[0][1])
+        heads.append(as_scalar(f"{w}.heading", f.get("heading", float(np.arctan2(*(goal - start)[::-1])))))
+    names = [a.name for a in agents]
+    pairs = tuple(CollisionPair(a, b) for i, a in enumerate(names) for b in names[i + 1:])
+    net = _prefixed("robots", lambda: InteractionNetwork(tuple(agents), pairs=pairs, radii=radii))
+    share = as_scalar("robots.pair_rotation", r.get("pair_rotation", 1.0), positive=True)
+    return TrackingSpec(net, np.array(x0, dtype=float).ravel(), tuple(sps), "unicycle", tau,
+                        substeps=as_int("robots.substeps", r.get("substeps", 20), minimum=1, maximum=10_000),
+                        heading0=tuple(heads), v_min=as_scalar("robots.v_min", r.get("v_min", 0.5), positive=True),
+                        goal_tolerance=as_scalar("robots.goal_tolerance", r.get("goal_tolerance", 1.0), positive=True),
+                        deadlock_window=max(1, int(round(as_scalar("robots.deadlock_window_s",
+                                                                   r.get("deadlock_window_s", 10.0), positive=True) / tau))),
+                        deadlock_motion=as_scalar("robots.deadlock_motion", r.get("deadlock_motion", 0.5), positive=True),
+                        design={"pair_rotation": share}, area=tuple(area.tolist()))
+
+
+def design_options(controller: dict) -> dict:
+    """The dpc design's keyword arguments from ``[controller]``."""
+    out = {}
+    for key in DESIGN_KEYS:
+        if key in controller:
+            v = controller[key]
+            out[key] = v if key in ("T", "gain_R") else as_scalar(f"controller.{key}", v)
+    return out
