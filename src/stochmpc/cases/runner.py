@@ -176,7 +176,8 @@ def tracking_fields(case: Case, result: MonteCarloResult, design, design_s: floa
     times = [[e["time_to_goal_s"][i] for e in extras] for i in range(len(names))]
     out["time_to_goal_s"] = {n: (None if any(t is None for t in ts) else max(ts)) for n, ts in zip(names, times)}
     dead = [dict(d, run=r) for r, e in enumerate(extras) for d in e["deadlocks"]]
-    out["deadlocks"] = {"runs_with_deadlock": sum(bool(e["deadlocks"]) for e in extras), "events": dead[:20]}
+    out["deadlocks"] = {"runs_with_deadlock": sum(any(not d["resolved"] for d in e["deadlocks"]) for e in extras),
+                        "runs_with_stall": sum(bool(e["deadlocks"]) for e in extras), "events": dead[:20]}
 
     def quant(hist, maximum):
         if hist is None or int(hist.sum()) == 0:

@@ -22,6 +22,8 @@ stays feasible and both new references keep the pair apart (the argument of (7.4
 
 from __future__ import annotations
 
+import math
+
 import daqp
 import numpy as np
 
@@ -123,6 +125,12 @@ class DPCAgent:
             G2 = np.vstack([np.hstack([Gv, Gx]), np.hstack([np.zeros((d.E_H.shape[0], nv)), -d.E_H])])
             self._qp_H, self._qp_G = H2, G2
         self._pN = pred
+        p = d.C.shape[0]
+        self._G_static = np.vstack([np.eye(p), -np.eye(p), np.eye(p), -np.eye(p)])
+        self._g_static = np.concatenate([d.y_upper, -d.y_lower])
+        self._Hy = 2 * (d.gamma * np.eye(p) + d.T)
+        self._Hy_inv = np.linalg.inv(self._Hy)
+        self._lower_bounds = {}
 
     def reset(self) -> None:
         d = self.design
@@ -305,9 +313,8 @@ class DPCAgent:
         """Rows G y <= g of (7.30), (7.31), (7.28), and the tangent rows of the collision pairs."""
         d = self.design
         prev = self._y[-1]                                     # y~_{t+N-1}
-        p = prev.size
-        G = [np.eye(p), -np.eye(p), np.eye(p), -np.eye(p)]
-        g = [prev + d.epsilon, d.epsilon - prev, d.y_upper, -d.y_lower]        # (7.30) with q = inf, (7.31)
+        G = [self._G_static]
+        g = [prev + d.epsilon, d.epsilon - prev, self._g_static]           # (7.30) with q = inf, (7.31)
         for h in range(d.cons_own.shape[0]):                   # (7.28)
             others = float(d.cons_others[h] @ y_nb) if y_nb.size else 0.0
             k = float(d.cons_own[h] @ prev) + others           # k_{h,t+N-1} (7.27)
@@ -337,13 +344,16 @@ class DPCAgent:
         d = self.design
         prev = self._y[-1]
         ysp = self.setpoint(self.t)
-        Hm = 2 * (d.gamma * np.eye(prev.size) + d.T)
+        Hm = self._Hy
         f = -2 * (d.gamma * prev + d.T @ ysp)
         G, g = self._reference_rows(y_nb, y_parts, sps)
         self.last_reference_rows = (G, g)
-        y = -np.linalg.solve(Hm, f)
+        y = -self._Hy_inv @ f
         if np.max(G @ y - g) > 0:
-            sol, _, flag, _ = daqp.solve(Hm, f, G, g, np.full(g.size, -1e30), np.zeros(g.size, dtype=np.int32))
+            lower = self._lower_bounds.get(g.size)
+            if lower is None:
+                lower = self._lower_bounds[g.size] = (np.full(g.size, -1e30), np.zeros(g.size, dtype=np.int32))
+            sol, _, flag, _ = daqp.solve(Hm, f, G, g, lower[0], lower[1])
             y = np.asarray(sol) if flag in (1, 2) else None
             if y is None or np.max(G @ y - g) > 1e-6 * max(1.0, np.abs(g).max()):
                 # the shifted reference (y~_{t+N} = y~_{t+N-1}) is the feasibility candidate of Theorem 4
@@ -393,18 +403,21 @@ def tangent_normal(anchor: np.ndarray, far: np.ndarray, margin: float, goal_anch
     of centres by that share of the angle, so the row keeps slack (D cos(theta) - margin) to split while the
     pair is far apart, and becomes the tangent as they meet.
     """
-    r = far - anchor
-    D = float(np.hypot(*r))
+    rx, ry = float(far[0] - anchor[0]), float(far[1] - anchor[1])
+    D = math.hypot(rx, ry)
     if D <= margin:                  # the pair is already too close (never after a feasible start): push apart
-        return r / D if D > 0 else np.array([1.0, 0.0])
-    rh = r / D
-    perp = np.array([-rh[1], rh[0]])
-    theta = np.arccos(margin / D)
-    best, best_cost = None, np.inf
+        return np.array([rx / D, ry / D]) if D > 0 else np.array([1.0, 0.0])
+    hx, hy = rx / D, ry / D
+    theta = math.acos(margin / D)
+    c, s = math.cos(theta), math.sin(theta)
+    gax, gay = float(goal_anchor[0] - anchor[0]), float(goal_anchor[1] - anchor[1])
+    gfx, gfy = float(goal_far[0] - far[0]), float(goal_far[1] - far[1])
+    best, best_cost = 1.0, math.inf
     for sgn in (1.0, -1.0):
-        tangent = np.cos(theta) * rh + sgn * np.sin(theta) * perp
-        cost = max(0.0, tangent @ (goal_anchor - anchor)) + max(0.0, -(tangent @ (goal_far - far)))
+        tx, ty = c * hx - sgn * s * hy, c * hy + sgn * s * hx          # cos(theta) r + sgn sin(theta) r_perp
+        cost = max(0.0, tx * gax + ty * gay) + max(0.0, -(tx * gfx + ty * gfy))
         if cost < best_cost - 1e-12:
             best, best_cost = sgn, cost
     th = share * theta
-    return np.cos(th) * rh + best * np.sin(th) * perp
+    c, s = math.cos(th), math.sin(th)
+    return np.array([c * hx - best * s * hy, c * hy + best * s * hx])

@@ -218,19 +218,25 @@ def _goals(sc: TrackingScenario, y: np.ndarray, net) -> dict:
             when.append(k * sc.tau)
         else:
             when.append(None)
-        # deadlock: for deadlock_window steps the output moved less than deadlock_motion while off the goal
+        # deadlock: for deadlock_window steps the output moved less than deadlock_motion while off its goal;
+        # it is resolved when the output later moves away from where it stalled
         w = sc.deadlock_window
-        start = None
-        for t in range(w, steps + 1):
+        t = w
+        while t <= steps:
             seg = y[t - w:t + 1, sl]
             still = np.max(np.linalg.norm(seg - seg[-1], axis=1)) < sc.deadlock_motion
             off_goal = np.linalg.norm(y[t, sl] - goal_at[t, sl]) > sc.goal_tolerance
             if still and off_goal and _stable_setpoint(sc, i, t - w, t):
-                start = (t - w) * sc.tau
-                break
-        if start is not None:
-            deadlocks.append({"agent": net.agents[i].name, "since_s": start,
-                              "distance_to_goal": float(dist[-1])})
+                moved = np.flatnonzero(np.linalg.norm(y[t:, sl] - y[t, sl], axis=1) >= sc.deadlock_motion)
+                until = None if moved.size == 0 else t + int(moved[0])
+                deadlocks.append({"agent": net.agents[i].name, "since_s": (t - w) * sc.tau,
+                                  "until_s": None if until is None else until * sc.tau, "resolved": until is not None,
+                                  "distance_to_goal": float(np.linalg.norm(y[t, sl] - goal_at[t, sl]))})
+                if until is None:
+                    break
+                t = until + w
+            else:
+                t += 1
     return {"goal_reached": reached, "time_to_goal_s": when, "deadlocks": deadlocks}
 
 
