@@ -97,7 +97,7 @@ class DPCAgent:
         nb = Gv.shape[0]
         base = np.zeros(nb)
         r = 0
-        for k in range(N):
+        for _ in range(N):
             nz = d.Cz.shape[0]
             base[r:r + 2 * nz] = np.concatenate([d.delta_z, d.delta_z])
             r += 2 * nz

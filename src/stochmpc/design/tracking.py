@@ -58,7 +58,7 @@ def block_diagonal_gain(A, B, dims_x, dims_u, Q=None, margin: float = 0.999):
     """
     import cvxpy as cp
 
-    n, m = A.shape[0], B.shape[1]
+    n = A.shape[0]
     S_blocks = [cp.Variable((k, k), symmetric=True) for k in dims_x]
     Y_blocks = [cp.Variable((mu, k)) for mu, k in zip(dims_u, dims_x)]
     S = cp.bmat([[S_blocks[i] if i == j else np.zeros((dims_x[i], dims_x[j])) for j in range(len(dims_x))]
@@ -69,8 +69,12 @@ def block_diagonal_gain(A, B, dims_x, dims_u, Q=None, margin: float = 0.999):
     lmi = cp.bmat([[margin * S, AS.T], [AS, S]])
     cons = [0.5 * (lmi + lmi.T) >> 1e-7 * np.eye(2 * n), S >> 1e-4 * np.eye(n), S << 1e4 * np.eye(n)]
     prob = cp.Problem(cp.Minimize(cp.norm(Y, "fro") - 1e-3 * cp.log_det(S)), cons)
+    import warnings
+
     try:
-        prob.solve(solver=cp.CLARABEL)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            prob.solve(solver=cp.CLARABEL)
     except cp.error.SolverError:
         return None
     if prob.status not in ("optimal", "optimal_inaccurate"):
@@ -121,7 +125,8 @@ class SeriesRPI:
             if s % 16 == 15 and np.linalg.norm(Fk, 2) <= TAIL_NORM:
                 break
         else:
-            raise InputError("epsilon", "the reference dynamics (7.12) converge too slowly for its RPI set")
+            raise InputError("controller.gain", "the reference dynamics (7.12) converge too slowly for an RPI set "
+                             "(F_chi nearly unstable)")
         self.generators = np.hstack(gens)
         theta = np.linalg.norm(Fk, 2)
         radius = float(np.linalg.norm(self.generators, axis=0).sum())
@@ -172,7 +177,7 @@ class ModalRPI:
                              "change the local gain (controller.Q/R)")
         self.T, self.Tinv, self.blocks = T, np.linalg.inv(T), blocks
         self.rows, self.owner = [], []     # facet normals in modal coordinates, and their block
-        for b, (kind, rate, start, sides) in enumerate(blocks):
+        for b, (kind, _, start, sides) in enumerate(blocks):
             if kind == "real":
                 for sgn in (1.0, -1.0):
                     r = np.zeros(n)
@@ -276,8 +281,8 @@ class DPCAgentDesign(PersistentDesign):
         kw["E"] = kw["E"].reshape(n, -1)
         kw["E_H"] = kw["E_H"].reshape(-1, n)
         kw["cons_own"] = kw["cons_own"].reshape(-1, p)
-        kw["cons_others"] = kw["cons_others"].reshape(len(kw["cons_own"]), -1)
-        kw["L"] = kw["L"].reshape(kw["E"].shape[1], -1)
+        kw["cons_others"] = kw["cons_others"].reshape(len(kw["cons_own"]), int(sum(kw["neighbour_p"])))
+        kw["L"] = kw["L"].reshape(kw["E"].shape[1], int(sum(kw["neighbour_nz"])))
         kw["Dz"] = kw["Dz"].reshape(-1, m)
         kw["Cz"] = kw["Cz"].reshape(-1, n)
 
@@ -445,14 +450,14 @@ def design_dpc(net: InteractionNetwork, Q=1.0, R=1.0, T=1.0, *, N: int = 3, gamm
     rho_chi = _rho(Fchi)
     if rho_chi >= 1:
         raise AssumptionFailed("controller.gain", f"Assumption 8 fails: F_chi has spectral radius {rho_chi:.4g}")
+    # ---- step 3: E_i, Z_i (Assumption 9), Delta_i^z
+    modal, zeta, dz, small_gain = _coupling_sets(net, Ks, Fii, z_fraction)
     # ---- step 2: Delta^chi (7.12) through its support function
     offp = np.concatenate([[0], np.cumsum([a.p for a in net.agents])])
     eps_full = np.concatenate([np.full(a.p, e) for a, e in zip(net.agents, eps)])
     I = np.eye(Fchi.shape[0])
     Wt = -np.linalg.solve(I - Fchi, Fchi @ G) * eps_full               # generators of W~ (7.12)
     delta_chi = SeriesRPI(Fchi, Wt)
-    # ---- step 3: E_i, Z_i (Assumption 9), Delta_i^z
-    modal, zeta, dz, small_gain = _coupling_sets(net, Ks, Fii, z_fraction)
     # ---- step 4: X_hat, U_hat, Sigma_i, Y_i; then l~_h, the collision margins and P_i
     agents = []
     tight = []
@@ -492,7 +497,7 @@ def design_dpc(net: InteractionNetwork, Q=1.0, R=1.0, T=1.0, *, N: int = 3, gamm
         cn = net.constraint_neighbours(i)
         offc = np.concatenate([[0], np.cumsum([net.agents[j].p for j in cn])]).astype(int)
         own, others, lt, nh = [], [], [], []
-        for rows, l_h, name in cons:
+        for rows, l_h, _ in cons:
             if i not in rows:
                 continue
             lt.append(l_h - sum(_tightening(net, j, rows[j], radius_bound[j], delta_chi, zeta[j], Ks[j])

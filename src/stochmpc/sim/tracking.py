@@ -73,7 +73,7 @@ class TrackingScenario:
                 rows.append(LimitRow(f"{a.name}: x[{k + 1}] in X", "state", i))
             for k in range(a.m):
                 rows.append(LimitRow(f"{a.name}: u[{k + 1}] in U", "input", i))
-        for rows_h, _, name in net.coupling_constraints:
+        for _, _, name in net.coupling_constraints:
             rows.append(LimitRow(name, "coupling", None))
         for i, j in net.collision_pairs:
             rows.append(LimitRow(f"no collision {net.agents[i].name}-{net.agents[j].name}", "collision", None))
