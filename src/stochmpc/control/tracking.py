@@ -125,12 +125,37 @@ class DPCAgent:
             G2 = np.vstack([np.hstack([Gv, Gx]), np.hstack([np.zeros((d.E_H.shape[0], nv)), -d.E_H])])
             self._qp_H, self._qp_G = H2, G2
         self._pN = pred
+        # where the reference windows enter the right-hand sides: one fancy-index update per step
+        ix_xu = np.concatenate([np.arange(cx, cx + n) for cx, _ in self._xcol])
+        ix_uu = np.concatenate([np.arange(cu, cu + m) for cu, _ in self._ucol])
+        self._ix = (ix_xu, ix_xu + n, ix_uu, ix_uu + m)
+        # message layouts: what each sender's values hold, what each receiver gets
+        senders = {}
+        zoff = np.concatenate([[0], np.cumsum(d.neighbour_nz)]).astype(int)
+        yoff = np.concatenate([[0], np.cumsum(d.neighbour_p)]).astype(int)
+        for j in sorted(set(d.neighbours) | set(d.constraint_neighbours)):
+            zs = (int(zoff[d.neighbours.index(j)]), int(zoff[d.neighbours.index(j) + 1])) if j in d.neighbours else None
+            ys = (int(yoff[d.constraint_neighbours.index(j)]), int(yoff[d.constraint_neighbours.index(j) + 1])) \
+                if j in d.constraint_neighbours else None
+            senders[j] = (zs, ys, j in d.pair_partner)
+        self._senders = senders
+        self._receivers = [(h, h in d.influenced, h in d.constraint_neighbours, h in d.pair_partner)
+                           for h in sorted(set(d.influenced) | set(d.constraint_neighbours))]
         p = d.C.shape[0]
         self._G_static = np.vstack([np.eye(p), -np.eye(p), np.eye(p), -np.eye(p)])
         self._g_static = np.concatenate([d.y_upper, -d.y_lower])
         self._Hy = 2 * (d.gamma * np.eye(p) + d.T)
         self._Hy_inv = np.linalg.inv(self._Hy)
-        self._lower_bounds = {}
+        # with a diagonal Hessian the box rows (7.30), (7.31) alone are solved by a clip
+        self._diagonal_Hy = bool(np.allclose(self._Hy, np.diag(np.diag(self._Hy))))
+        tdiag = np.diag(d.T)
+        self._blend = (d.gamma / (d.gamma + tdiag), tdiag / (d.gamma + tdiag))   # the unconstrained (7.29) optimum
+        nrows = 4 * p + d.cons_own.shape[0] + len(d.pair_partner)
+        self._Gy = np.zeros((nrows, p))
+        self._Gy[:4 * p] = self._G_static
+        self._Gy[4 * p:4 * p + d.cons_own.shape[0]] = d.cons_own
+        self._lower_y = (np.full(nrows, -1e30), np.zeros(nrows, dtype=np.int32))
+        self._pair_first = 4 * p + d.cons_own.shape[0]
 
     def reset(self) -> None:
         d = self.design
@@ -138,6 +163,9 @@ class DPCAgent:
         self.t = 0
         self._y, self._x, self._e, self._u = st["y"].copy(), st["x"].copy(), st["e"].copy(), st["u"].copy()
         self._z = self._x[:d.N] @ d.Cz.T + self._u @ d.Dz.T
+        self._z_nb = np.zeros(int(sum(d.neighbour_nz)))
+        self._y_nb = np.zeros(int(sum(d.neighbour_p)))
+        self._gy = np.zeros(self._Gy.shape[0])
         self._s = st["s"].copy()                     # s~_t .. s~_{t+N-1}; the last arrives with the inbox
         self._qp = ParametricQP(self._qp_H, self._qp_G)
         self._plan = None
@@ -147,68 +175,68 @@ class DPCAgent:
         self.last_reference_rows = None
 
     # ------------------------------------------------------------------ messages
-    def _layout(self, sender: int) -> tuple[bool, bool, bool]:
-        d = self.design
-        dyn = sender in d.neighbours
-        con = sender in d.constraint_neighbours
-        sp = sender in d.pair_partner
-        return dyn, con, sp
-
-    def _message_for(self, receiver: int, step: int, time: int) -> Message:
-        d = self.design
+    def _message_for(self, receiver: int, step: int, time: int, dyn: bool, con: bool, sp: bool) -> Message:
         vals = []
-        if receiver in d.influenced:
+        if dyn:
             vals += self._z[-1].tolist()                        # z~_{t+N}
-        if receiver in d.constraint_neighbours:
+        if con:
             vals += self._y[-1].tolist()                        # y~_{t+N}
-        if receiver in d.pair_partner:
+        if sp:
             vals += self.setpoint(max(step, 0)).tolist()        # the set-point: the side of Fig. 7.4's tangent
         return Message(self.index, receiver, step, time, tuple(vals))
 
+    def _outbox(self, step: int, time: int) -> list[Message]:
+        return [self._message_for(h, step, time, dyn, con, sp) for h, dyn, con, sp in self._receivers]
+
     def receivers(self) -> list[int]:
-        d = self.design
-        return sorted(set(d.influenced) | set(d.constraint_neighbours))
+        return [r[0] for r in self._receivers]
 
     def initial_outbox(self) -> list[Message]:
         """'Step -1': z~_{N-1} and y~_{N-1} of the initial windows."""
-        self._z_last = self._z[-1]
-        return [self._message_for(h, -1, self.design.N - 1) for h in self.receivers()]
+        return self._outbox(-1, self.design.N - 1)
 
     def _read(self, inbox):
-        d = self.design
-        z_parts, y_parts, sps = {}, {}, {}
+        """Fill the buffers of the neighbours' z~ (N_i order) and y~ (constraint neighbours' order)."""
+        y_parts, sps = {}, {}
+        seen = 0
+        me, step = self.index, self.t - 1
         for msg in inbox:
-            if msg.receiver != self.index:
+            layout = self._senders.get(msg.sender)
+            if msg.receiver != me:
                 raise InputError("inbox", f"agent {self.name!r} got a message addressed to agent {msg.receiver}")
-            if msg.step != self.t - 1:
-                raise InputError("inbox", f"agent {self.name!r} at step {self.t} got a message of step {msg.step}")
-            dyn, con, sp = self._layout(msg.sender)
-            if not (dyn or con):
+            if layout is None:
                 raise InputError("inbox", f"agent {self.name!r} got a message from agent {msg.sender}, which is not "
                                  "one of its neighbours")
-            v = np.asarray(msg.values, dtype=float)
+            if msg.step != step:
+                raise InputError("inbox", f"agent {self.name!r} at step {self.t} got a message of step {msg.step}")
+            zs, ys, sp = layout
+            v = msg.values
             k = 0
-            if dyn:
-                nz = d.neighbour_nz[d.neighbours.index(msg.sender)]
-                z_parts[msg.sender], k = v[k:k + nz], k + nz
-            if con:
-                p = d.neighbour_p[d.constraint_neighbours.index(msg.sender)]
-                y_parts[msg.sender], k = v[k:k + p], k + p
+            if zs is not None:
+                k = zs[1] - zs[0]
+                self._z_nb[zs[0]:zs[1]] = v[:k]
+            if ys is not None:
+                w = ys[1] - ys[0]
+                self._y_nb[ys[0]:ys[1]] = v[k:k + w]
+                y_parts[msg.sender] = self._y_nb[ys[0]:ys[1]]
+                k += w
             if sp:
-                sps[msg.sender] = v[k:k + 2]
-        missing = [j for j in set(d.neighbours) | set(d.constraint_neighbours) if j not in z_parts and j not in y_parts]
-        if missing:
-            raise InputError("inbox", f"agent {self.name!r} at step {self.t} is missing the message of agent {missing[0]}")
-        z = np.concatenate([z_parts[j] for j in d.neighbours]) if d.neighbours else np.zeros(0)
-        y = np.concatenate([y_parts[j] for j in d.constraint_neighbours]) if d.constraint_neighbours else np.zeros(0)
-        return z, y, y_parts, sps
+                sps[msg.sender] = np.array(v[k:k + 2])
+            seen += 1
+        if seen != len(self._senders):
+            got = {m.sender for m in inbox}
+            missing = [j for j in self._senders if j not in got]
+            raise InputError("inbox", f"agent {self.name!r} at step {self.t} is missing the message of agent "
+                             f"{missing[0] if missing else '?'}")
+        return self._z_nb, self._y_nb, y_parts, sps
 
     def setpoint(self, t: int) -> np.ndarray:
-        out = self._setpoints[0][1]
-        for k, y in self._setpoints:
-            if k <= t:
-                out = y
-        return out
+        """y_set-point^[i] at step t."""
+        sp = self._setpoints
+        k = len(sp) - 1
+        while sp[k][0] > t:
+            k -= 1
+        return sp[k][1]
 
     # ------------------------------------------------------------------ on-line
     def step(self, x: np.ndarray, inbox) -> tuple[np.ndarray, list[Message]]:
@@ -226,28 +254,27 @@ class DPCAgent:
         y_new = self._reference_output(y_nb, y_parts, sps)
         # the updates after (7.38): y~_{t+N}, e~_{t+N} (7.7b), u~_{t+N} (7.7f), z~_{t+N} (7.7c)
         e_new = self._e[-1] + y_new - d.C @ self._x[-2]
-        x_new = self._x[-1]
+        x_new = self._x[-1].copy()
         u_new = d.Kx @ x_new + d.Ke @ e_new
         z_new = d.Cz @ x_new + d.Dz @ u_new
-        self._y = np.vstack([self._y[1:], y_new])
-        self._e = np.vstack([self._e[1:], e_new])
-        self._u = np.vstack([self._u[1:], u_new])
-        self._z = np.vstack([self._z[1:], z_new])
-        self._x = np.vstack([self._x[1:], x_new])          # x~_{t+1..t+N}, and a slot for x~_{t+N+1}
-        self._s = np.vstack([self._s[1:], np.zeros_like(s_last)])
-        out = [self._message_for(h, self.t, self.t + d.N) for h in self.receivers()]
+        for win, new in ((self._y, y_new), (self._e, e_new), (self._u, u_new), (self._z, z_new), (self._x, x_new)):
+            win[:-1] = win[1:]                             # shift in place; x~ keeps a slot for x~_{t+N+1}
+            win[-1] = new
+        self._s[:-1] = self._s[1:]
+        out = self._outbox(self.t, self.t + d.N)
         self.t += 1
         return u, out
 
     def _rhs(self, x: np.ndarray) -> np.ndarray:
         """Right-hand sides of (7.35b)-(7.36) in the deviations, for the current reference windows."""
         b = self._base.copy()
-        n, m = self.design.n, self.design.m
-        for k, ((cx, _), (cu, _)) in enumerate(zip(self._xcol, self._ucol)):
-            b[cx:cx + n] -= self._x[k]
-            b[cx + n:cx + 2 * n] += self._x[k]
-            b[cu:cu + m] -= self._u[k]
-            b[cu + m:cu + 2 * m] += self._u[k]
+        N = self.design.N
+        xs, us = self._x[:N].ravel(), self._u.ravel()
+        ixu, ixl, iuu, iul = self._ix
+        b[ixu] -= xs
+        b[ixl] += xs
+        b[iuu] -= us
+        b[iul] += us
         return b
 
     def _decide(self, x: np.ndarray) -> np.ndarray:
@@ -310,50 +337,68 @@ class DPCAgent:
 
     # ------------------------------------------------------------------ the reference-output layer (7.29)
     def _reference_rows(self, y_nb, y_parts, sps):
-        """Rows G y <= g of (7.30), (7.31), (7.28), and the tangent rows of the collision pairs."""
+        """Rows G y <= g of (7.30), (7.31), (7.28), and the tangent rows of the collision pairs (buffers, filled)."""
         d = self.design
         prev = self._y[-1]                                     # y~_{t+N-1}
-        G = [self._G_static]
-        g = [prev + d.epsilon, d.epsilon - prev, self._g_static]           # (7.30) with q = inf, (7.31)
+        G, g = self._Gy, self._gy
+        p = prev.size
+        g[:p] = prev + d.epsilon                               # (7.30) with q = inf
+        g[p:2 * p] = d.epsilon - prev
+        g[2 * p:4 * p] = self._g_static                        # (7.31)
+        r = 4 * p
         for h in range(d.cons_own.shape[0]):                   # (7.28)
             others = float(d.cons_others[h] @ y_nb) if y_nb.size else 0.0
             k = float(d.cons_own[h] @ prev) + others           # k_{h,t+N-1} (7.27)
             nh, lt = d.cons_nh[h], d.cons_ltilde[h]
-            G.append(d.cons_own[h][None, :])
-            g.append(np.array([lt - others - (nh - 1) / nh * (lt - k)]))
-        for q, lead, margin in zip(d.pair_partner, d.pair_leader, d.pair_margin):
-            other = y_parts[q]
-            anchor, far = (prev, other) if lead else (other, prev)
-            # both ends use the set-points sent last step, so both build the same row
+            g[r] = lt - others - (nh - 1) / nh * (lt - k)
+            r += 1
+        if d.pair_partner:
             mine = self.setpoint(max(self.t - 1, 0))
-            goals = (mine, sps[q]) if lead else (sps[q], mine)
-            a = tangent_normal(anchor, far, margin, goals[0], goals[1], d.pair_rotation)
+            px, py = float(prev[0]), float(prev[1])
+        for q, lead, margin in zip(d.pair_partner, d.pair_leader, d.pair_margin):
+            ox, oy = (float(v) for v in y_parts[q])
+            # both ends use the set-points sent last step, so both build the same row
+            if lead:
+                ax, ay, fx, fy, ga, gf = px, py, ox, oy, mine, sps[q]
+            else:
+                ax, ay, fx, fy, ga, gf = ox, oy, px, py, sps[q], mine
+            nx, ny = _tangent(ax, ay, fx, fy, float(margin), float(ga[0]), float(ga[1]), float(gf[0]), float(gf[1]),
+                              d.pair_rotation)
             # the row a' y_anchor - a' y_far <= -margin, split by (7.28) with n_h = 2; k = a'(anchor - far)
-            k = float(a @ (anchor - far))
+            k = nx * (ax - fx) + ny * (ay - fy)
             lt = -margin
             if lead:
-                G.append(a[None, :])
-                g.append(np.array([lt + a @ far - 0.5 * (lt - k)]))
+                G[r, 0], G[r, 1] = nx, ny
+                g[r] = lt + nx * fx + ny * fy - 0.5 * (lt - k)
             else:
-                G.append(-a[None, :])
-                g.append(np.array([lt - a @ anchor - 0.5 * (lt - k)]))
-        return np.vstack(G), np.concatenate(g)
+                G[r, 0], G[r, 1] = -nx, -ny
+                g[r] = lt - nx * ax - ny * ay - 0.5 * (lt - k)
+            r += 1
+        return G, g
 
     def _reference_output(self, y_nb, y_parts, sps) -> np.ndarray:
         """y~_{t+N}: the minimiser of (7.29) subject to (7.28), (7.30), (7.31)."""
         d = self.design
         prev = self._y[-1]
         ysp = self.setpoint(self.t)
-        Hm = self._Hy
-        f = -2 * (d.gamma * prev + d.T @ ysp)
         G, g = self._reference_rows(y_nb, y_parts, sps)
         self.last_reference_rows = (G, g)
-        y = -self._Hy_inv @ f
-        if np.max(G @ y - g) > 0:
-            lower = self._lower_bounds.get(g.size)
-            if lower is None:
-                lower = self._lower_bounds[g.size] = (np.full(g.size, -1e30), np.zeros(g.size, dtype=np.int32))
-            sol, _, flag, _ = daqp.solve(Hm, f, G, g, lower[0], lower[1])
+        p = prev.size
+        if self._diagonal_Hy:
+            # the separable problem with the box rows only is solved by a clip; if that point keeps the other
+            # rows it is the optimum of the whole problem (the optimum of a relaxation, and feasible)
+            w_prev, w_sp = self._blend
+            y = w_prev * prev + w_sp * ysp
+            y = np.minimum(np.maximum(y, np.maximum(prev - d.epsilon, d.y_lower)), np.minimum(prev + d.epsilon, d.y_upper))
+            f = None
+        else:
+            f = -2 * (d.gamma * prev + d.T @ ysp)
+            y = -self._Hy_inv @ f
+        if G.shape[0] > 4 * p and np.max(G[4 * p:] @ y - g[4 * p:]) > 0 or not self._diagonal_Hy and \
+                np.max(G @ y - g) > 0:
+            if f is None:
+                f = -2 * (d.gamma * prev + d.T @ ysp)
+            sol, _, flag, _ = daqp.solve(self._Hy, f, G, g, *self._lower_y)
             y = np.asarray(sol) if flag in (1, 2) else None
             if y is None or np.max(G @ y - g) > 1e-6 * max(1.0, np.abs(g).max()):
                 # the shifted reference (y~_{t+N} = y~_{t+N-1}) is the feasibility candidate of Theorem 4
@@ -403,15 +448,21 @@ def tangent_normal(anchor: np.ndarray, far: np.ndarray, margin: float, goal_anch
     of centres by that share of the angle, so the row keeps slack (D cos(theta) - margin) to split while the
     pair is far apart, and becomes the tangent as they meet.
     """
-    rx, ry = float(far[0] - anchor[0]), float(far[1] - anchor[1])
+    return np.array(_tangent(float(anchor[0]), float(anchor[1]), float(far[0]), float(far[1]), float(margin),
+                             float(goal_anchor[0]), float(goal_anchor[1]), float(goal_far[0]), float(goal_far[1]),
+                             share))
+
+
+def _tangent(ax, ay, fx, fy, margin, gax, gay, gfx, gfy, share):
+    """:func:`tangent_normal` on plain floats (the agent's hot path)."""
+    rx, ry = fx - ax, fy - ay
     D = math.hypot(rx, ry)
     if D <= margin:                  # the pair is already too close (never after a feasible start): push apart
-        return np.array([rx / D, ry / D]) if D > 0 else np.array([1.0, 0.0])
+        return (rx / D, ry / D) if D > 0 else (1.0, 0.0)
     hx, hy = rx / D, ry / D
     theta = math.acos(margin / D)
     c, s = math.cos(theta), math.sin(theta)
-    gax, gay = float(goal_anchor[0] - anchor[0]), float(goal_anchor[1] - anchor[1])
-    gfx, gfy = float(goal_far[0] - far[0]), float(goal_far[1] - far[1])
+    gax, gay, gfx, gfy = gax - ax, gay - ay, gfx - fx, gfy - fy
     best, best_cost = 1.0, math.inf
     for sgn in (1.0, -1.0):
         tx, ty = c * hx - sgn * s * hy, c * hy + sgn * s * hx          # cos(theta) r + sgn sin(theta) r_perp
@@ -420,4 +471,4 @@ def tangent_normal(anchor: np.ndarray, far: np.ndarray, margin: float, goal_anch
             best, best_cost = sgn, cost
     th = share * theta
     c, s = math.cos(th), math.sin(th)
-    return np.array([c * hx - best * s * hy, c * hy + best * s * hx])
+    return c * hx - best * s * hy, c * hy + best * s * hx
