@@ -282,7 +282,7 @@ def _stats(t: np.ndarray) -> dict:
 
 
 def run_bench(json_path=None, quick: bool = False,
-              parts=("latency", "peers", "memory", "throughput", "scaling", "scaling-network"),
+              parts=("latency", "peers", "memory", "throughput", "scaling", "scaling-network", "tracking"),
               out=print) -> dict:
     """Measure and print; write JSON to ``json_path`` if given.
 
@@ -382,9 +382,19 @@ def run_bench(json_path=None, quick: bool = False,
         for M, d, st in zip(network["central"]["M"], network["central"]["design_s"], network["central"]["step_ms"]):
             print(f"psmpc-fixed (centralised) M = {M:5d}: design {d:7.2f} s, step {1e3 * st:7.1f} us")
         print(f"dpsmpc slopes in M: design {network['design_s_slope']:.2f}, agent step {network['agent_step_ms_slope']:.2f}")
+    tracking = None
+    if "tracking" in parts:
+        from .experiments.chapter7 import tracking_bench
+
+        tracking = tracking_bench(quick=quick)
+        for name, r in tracking.items():
+            print(f"dpc {name:20s} agent step {1e3 * r['agent_step_ms_median']:6.1f} us (p95 "
+                  f"{1e3 * r['agent_step_ms_p95']:6.1f}), network step {1e3 * r['network_step_ms_median']:6.1f} us"
+                  + (f" | centralised tracking MPC of the collective system {1e3 * r['centralised_step_ms_median']:6.1f}"
+                     " us" if "centralised_step_ms_median" in r else ""))
     doc = {"machine": platform.machine(), "python": platform.python_version(), "entries": entries,
            "peers": peers, "memory": memory, "throughput": throughput, "scaling": scaling,
-           "scaling_network": network}
+           "scaling_network": network, "tracking": tracking}
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(doc, indent=2))

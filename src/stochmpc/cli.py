@@ -115,7 +115,7 @@ def _run_like(args, methods: list[str]) -> None:
     for m in methods:
         get_method(m, "--methods" if args.command == "compare" else "--method")
     case = resolve_case(args.case)
-    if args.animate:
+    if args.animate and (case.tracking is None or case.tracking.plant != "unicycle"):
         raise InputError("--animate", f"case {case.name!r} has no robots to animate (fleet cases of Chapters 7-8)")
     actors, cluster = None, None
     if args.agents_on_dask:
@@ -125,7 +125,7 @@ def _run_like(args, methods: list[str]) -> None:
     executor = None if actors is not None else _executor(args.scheduler)
     if args.workers is not None and args.workers < 1:
         raise InputError("--workers", f"must be >= 1, got {args.workers}")
-    keep = 10**9 if args.save_trajectories else (100 if args.plot else 0)
+    keep = 10**9 if args.save_trajectories else (100 if args.plot else (1 if args.animate else 0))
     runs, skipped = [], []
     try:
         for m in methods:
@@ -165,6 +165,11 @@ def _run_like(args, methods: list[str]) -> None:
         _write(args.json, json.dumps(doc, indent=2))
     if args.save_trajectories:
         _save_trajectories(args.save_trajectories, runs)
+    if args.animate:
+        from .report.animate import animate_robots
+
+        written = animate_robots(runs[0].result.records[0], runs[0].result.scenario, args.animate)
+        print(f"animation: {written}")
     if args.plot:
         from .report import plot_runs
 

@@ -80,7 +80,7 @@ def tracking_scenario(case: Case, m, steps: int, actors=None):
     nearest = tuple(tuple((k, a.nearest_feasible(y)) for k, y in sps) for a, sps in zip(design.agents, spec.setpoints))
     sc = TrackingScenario(spec.network, factories, spec.x0, steps, spec.setpoints, nearest, spec.plant, spec.tau,
                           spec.substeps, spec.heading0, spec.v_min, spec.goal_tolerance, spec.deadlock_window,
-                          spec.deadlock_motion, case.simulation.constraints_from, actors)
+                          spec.deadlock_motion, case.simulation.constraints_from, actors, spec.area)
     return design, sc
 
 

@@ -398,7 +398,8 @@ def design_dpc(net: InteractionNetwork, Q=1.0, R=1.0, T=1.0, *, N: int = 3, gamm
     z_fraction : float
         Half-widths of Delta_i^z as a fraction of the range of z_i over X_i x U_i.
     terminal_share : float
-        Share of the X_hat_i x U_hat_i half-widths that Sigma_i may use (7.25b).
+        Share of the room of X_hat_i x U_hat_i (the distance from the working point to the nearer bound) that
+        Sigma_i may use (7.25b).
     tau : float, optional
         Sample time; with collision pairs it sizes the inter-sample margin.
     gain : {"auto", "lq", "lmi"}
@@ -652,9 +653,15 @@ def _terminal_set(a, K, F, dz, tight, share) -> Polytope:
     xl, xu, ul, uu = tight
     Zm = _z_output_map(a, K)
     rows = np.vstack([Zm, -Zm, np.eye(a.n), -np.eye(a.n), K, -K])
-    hx, hu = share * (xu - xl) / 2, share * (uu - ul) / 2
+    hx, hu = share * _room(xl, xu), share * _room(ul, uu)
     rhs = np.concatenate([dz, dz, hx, hx, hu, hu])
     return maximal_positive_invariant(F, Polytope(rows, rhs))
+
+
+def _room(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Distance from the working point (0 when inside the box, else its centre) to the nearer bound."""
+    c = np.where((lower <= 0) & (upper >= 0), 0.0, 0.5 * (lower + upper))
+    return np.minimum(upper - c, c - lower)
 
 
 def _output_boxes(net, Ks, Kchi, Fchi, G, off, offp, delta_chi, sigmas, tight):

@@ -11,6 +11,11 @@ import numpy as np  # noqa: E402
 
 def plot_runs(case_run, path, max_runs: int = 100) -> None:
     """State (or first two states in the plane), inputs, and violation rate per step."""
+    if case_run.case.tracking is not None:
+        rec = case_run.result.records[0]
+        if case_run.case.tracking.plant == "unicycle":
+            return plot_robots(rec, case_run.result.scenario, path, f"{case_run.case.name} / dpc")
+        return plot_tracking(rec, case_run.result.scenario, path, f"{case_run.case.name} / dpc")
     res = case_run.result
     recs = [r for r in res.records if r.x is not None][:max_runs]
     sc = res.scenario
@@ -64,3 +69,77 @@ def _draw_state_constraints(ax, sc, recs) -> None:
             ax.axvline(c.b / g[0], color="r", ls="--", lw=1)
     ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
     ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
+
+
+def _schedule_line(sched, steps):
+    """A piecewise-constant schedule [(step, y), ...] as an array (steps, p)."""
+    out = np.zeros((steps, len(sched[0][1])))
+    for (k, y), nxt in zip(sched, list(sched[1:]) + [(steps, None)]):
+        out[k:nxt[0]] = y
+    return out
+
+
+def plot_tracking(rec, scenario, path, title: str = "") -> None:
+    """Outputs y, reference outputs y~ and set-points of every agent (Fig. 7.7 style), one panel per output."""
+    y, yref = rec.extras["y"], rec.extras["y_ref"]
+    steps = len(yref)
+    t = np.arange(steps + 1) * scenario.tau
+    net = scenario.network
+    off = net.offsets("p")
+    fig, axes = plt.subplots(off[-1], 1, figsize=(9, 2.6 * off[-1]), sharex=True, squeeze=False)
+    for i, a in enumerate(net.agents):
+        sp = _schedule_line(scenario.setpoints[i], steps)
+        near = _schedule_line(scenario.nearest[i], steps)
+        for k in range(a.p):
+            ax = axes[off[i] + k, 0]
+            ax.plot(t, y[:, off[i] + k], "k-", lw=1.3, label=f"y^[{i + 1}] (output)")
+            ax.plot(t[:-1], yref[:, off[i] + k], "k--", lw=1, label=f"y~^[{i + 1}] (reference output)")
+            ax.step(t[:-1], sp[:, k], where="post", color="0.5", ls="-.", lw=1, label="set-point")
+            if np.any(np.abs(near[:, k] - sp[:, k]) > 1e-9):
+                ax.step(t[:-1], near[:, k], where="post", color="tab:red", ls=":", lw=1,
+                        label="nearest feasible set-point (7.39)")
+            ax.set_ylabel(f"{a.name} y{k + 1}")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="best")
+    axes[-1, 0].set_xlabel("t (s)")
+    axes[0, 0].set_title(title)
+    _save(fig, path)
+
+
+def plot_robots(rec, scenario, path, title: str = "", snapshots: int = 4) -> None:
+    """Trajectories in the plane (Fig. 7.5 style): starts (hollow), goals (filled), discs at a few instants."""
+    from matplotlib.patches import Circle
+
+    fine = rec.extras["fine"]
+    net = scenario.network
+    fig, ax = plt.subplots(figsize=(8, 5.2))
+    markers = "so^dvp<>h"
+    for i, a in enumerate(net.agents):
+        c = f"C{i % 10}"
+        ax.plot(fine[:, i, 0], fine[:, i, 1], color=c, lw=1.2, label=a.name)
+        ax.plot(*fine[0, i], marker=markers[i % 9], mfc="white", mec=c, ms=9, ls="none")
+        goal = scenario.nearest[i][-1][1]
+        ax.plot(*goal, marker=markers[i % 9], color=c, ms=9, ls="none")
+        for k in np.linspace(0, len(fine) - 1, snapshots).astype(int):
+            ax.add_patch(Circle(fine[k, i], net.radius(i), fill=False, ls="--", ec="0.5", lw=0.8))
+    area = scenario.area or (130.0, 80.0)
+    ax.set_xlim(0, area[0])
+    ax.set_ylim(0, area[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (cm)")
+    ax.set_ylabel("y (cm)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title(title + " (hollow: start, filled: goal, dashed: robot discs at "
+                 f"{snapshots} instants)")
+    _save(fig, path)
+
+
+def _save(fig, path) -> None:
+    from pathlib import Path
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -62,8 +62,7 @@ class TrackingScenario:
     deadlock_motion: float = 0.5
     constraints_from: int = 0
     actors: object = field(default=None, repr=False)
-    Q: object = None
-    R: object = None
+    area: tuple | None = None          # robots: the working area (width, height), for plots
 
     def __post_init__(self):
         net = self.network

@@ -1,0 +1,63 @@
+"""Animations of robot runs (``--animate``): discs, goals, the reference outputs and the predicted plans."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib import animation  # noqa: E402
+from matplotlib.patches import Circle  # noqa: E402
+
+from .._checks import InputError  # noqa: E402
+
+
+def animate_robots(record, scenario, path, fps: int = 10) -> Path:
+    """Write a GIF (or an MP4 where ffmpeg is installed and the path ends in .mp4) of one kept robot run."""
+    ex = getattr(record, "extras", None) or {}
+    if ex.get("fine") is None:
+        raise InputError("--animate", "the run kept no robot trajectory (only robot cases can be animated)")
+    net = scenario.network
+    fine, plans, yref = ex["fine"], ex["plans"], ex["y_ref"]
+    sub = scenario.substeps
+    M = net.M
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    area = getattr(scenario, "area", None) or (130.0, 80.0)
+    ax.set_xlim(0, area[0])
+    ax.set_ylim(0, area[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (cm)")
+    ax.set_ylabel("y (cm)")
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    goals = [sched[-1][1] for sched in scenario.nearest]
+    for i in range(M):
+        ax.plot(*goals[i], marker="*", ms=12, color=colors[i % len(colors)], ls="none")
+    discs = [ax.add_patch(Circle(fine[0, i], net.radius(i), fc=colors[i % len(colors)], alpha=0.5)) for i in range(M)]
+    trails = [ax.plot([], [], color=colors[i % len(colors)], lw=1)[0] for i in range(M)]
+    plan_lines = [ax.plot([], [], ls="--", marker=".", color=colors[i % len(colors)], lw=0.8)[0] for i in range(M)]
+    refs = [ax.plot([], [], marker="x", color=colors[i % len(colors)], ls="none")[0] for i in range(M)]
+    title = ax.set_title("")
+
+    def frame(k):
+        end = min((k + 1) * sub, len(fine)) - 1
+        for i in range(M):
+            discs[i].center = tuple(fine[end, i])
+            trails[i].set_data(fine[:end + 1, i, 0], fine[:end + 1, i, 1])
+            plan_lines[i].set_data(plans[k][:, 2 * i], plans[k][:, 2 * i + 1])
+            refs[i].set_data([yref[k, 2 * i]], [yref[k, 2 * i + 1]])
+        title.set_text(f"t = {k * scenario.tau:.1f} s")
+        return discs + trails + plan_lines + refs + [title]
+
+    anim = animation.FuncAnimation(fig, frame, frames=len(plans), blit=False)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix == ".mp4" and animation.writers.is_available("ffmpeg"):
+        anim.save(path, writer=animation.FFMpegWriter(fps=fps))
+    else:
+        if path.suffix != ".gif":
+            path = path.with_suffix(".gif")
+        anim.save(path, writer=animation.PillowWriter(fps=fps))
+    plt.close(fig)
+    return path
