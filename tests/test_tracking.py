@@ -213,3 +213,11 @@ def test_scenario_is_a_frozen_picklable_record():
     b = back.run(np.random.SeedSequence(0))
     np.testing.assert_array_equal(a.violations, b.violations)
     assert a.cost == b.cost
+
+
+def test_a_start_closer_than_the_pair_margin_is_refused_naming_the_initial_state():
+    t = builtin_table("unicycles-3")
+    t["robots"]["fleet"][1]["start"] = [40.0, 40.0]       # 12.6 cm from r1: inside the 19.5 cm row margin
+    with pytest.raises(InputError) as err:
+        scenario_for(case_from_dict(t), "dpc")
+    assert err.value.where == "simulation.x0" and "closer than their row's margin" in err.value.what

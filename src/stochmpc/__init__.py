@@ -22,6 +22,7 @@ from .control import (
     make_psmpc_controller,
 )
 from .control.distributed import DPSMPCAgent, Message
+from .control.tracking import DPCAgent
 from .design import (
     PSMPCDesign,
     design_avsmpc,
@@ -32,8 +33,19 @@ from .design import (
     design_tsmpc,
 )
 from .design.distributed import DPSMPCDesign, design_dpsmpc
+from .design.tracking import DPCDesign, design_dpc
 from .model import LinearSystem, Preview, as_linear_system, lqr_gain
-from .network import BlockNoise, Coupling, Network, Subsystem
+from .network import (
+    BlockNoise,
+    CollisionPair,
+    Coupling,
+    CouplingConstraint,
+    InteractionNetwork,
+    Network,
+    OutputCoupling,
+    Subsystem,
+    TrackingSubsystem,
+)
 from .noise import (
     EmpiricalNoise,
     GaussianNoise,
@@ -46,6 +58,7 @@ from .noise import (
 from .sets import Polytope, maximal_positive_invariant, mrpi_outer_approximation
 from .sim import Scenario, monte_carlo, simulate
 from .sim.network import NetworkScenario, Router, simulate_network
+from .sim.tracking import TrackingScenario, simulate_tracking
 
 __version__ = "0.1.0"
 
@@ -59,5 +72,7 @@ __all__ = [
     "design_tsmpc", "design_avsmpc", "design_scenario",
     "Case", "builtin_case", "load_case_file", "resolve_case", "BUILTIN", "run_case", "compare_case",
     "Subsystem", "Coupling", "Network", "BlockNoise", "design_dpsmpc", "DPSMPCDesign", "DPSMPCAgent", "Message",
+    "TrackingSubsystem", "OutputCoupling", "CouplingConstraint", "CollisionPair", "InteractionNetwork", "design_dpc",
+    "DPCDesign", "DPCAgent", "TrackingScenario", "simulate_tracking",
     "NetworkScenario", "Router", "simulate_network",
 ]

@@ -188,6 +188,27 @@ def _build_dpsmpc(case):
     return design, factories
 
 
+def _check_coupling_start(design, spec, y0) -> None:
+    """Theorem 4's start: k_{h,N-1} <= l~_h for every coupling row and every collision pair (7.26)-(7.27)."""
+    offp = np.concatenate([[0], np.cumsum([a.C.shape[0] for a in design.agents])])
+    ys = [y0[offp[i]:offp[i + 1]] for i in range(len(design.agents))]
+    for a in design.agents:
+        for q, lead, margin in zip(a.pair_partner, a.pair_leader, a.pair_margin):
+            gap = float(np.linalg.norm(ys[a.index] - ys[q]))
+            if lead and gap < margin:
+                raise InputError("simulation.x0", f"robots {a.name!r} and {design.agents[q].name!r} start "
+                                 f"{gap:.4g} apart, closer than their row's margin {margin:.4g} (radii, inter-sample "
+                                 "bulge and the sets of (7.26)); Theorem 4 needs k <= l~ at t = 0: lower "
+                                 "controller.epsilon or move the starts")
+        cn = a.constraint_neighbours
+        for h in range(a.cons_own.shape[0]):
+            yn = np.concatenate([ys[j] for j in cn]) if cn else np.zeros(0)
+            k = float(a.cons_own[h] @ ys[a.index] + (a.cons_others[h] @ yn if yn.size else 0.0))
+            if k > a.cons_ltilde[h] + 1e-9:
+                raise InputError("simulation.x0", f"agent {a.name!r}: the initial outputs violate the tightened "
+                                 f"coupling constraint {h} (k = {k:.4g} > l~ = {a.cons_ltilde[h]:.4g}, (7.26))")
+
+
 def _build_dpc(case):
     """Chapter 7: the design once, centrally (§7.3 steps 1-4); one agent factory per subsystem, each with its
     initial windows (the steady state of the initial outputs) and its own set-points."""
@@ -205,6 +226,7 @@ def _build_dpc(case):
             raise InputError("simulation.x0", f"agent {a.name!r}: the initial output {np.round(yi, 4).tolist()} lies "
                              f"outside Y_i = [{np.round(a.y_lower, 4).tolist()}, {np.round(a.y_upper, 4).tolist()}] "
                              "(7.25b); Theorem 4 needs a feasible start")
+    _check_coupling_start(design, spec, y0)
     start = design.start(y0)
     factories = tuple(partial(DPCAgent, a, start[i], spec.setpoints[i]) for i, a in enumerate(design.agents))
     return design, factories
