@@ -221,3 +221,49 @@ def test_a_start_closer_than_the_pair_margin_is_refused_naming_the_initial_state
     with pytest.raises(InputError) as err:
         scenario_for(case_from_dict(t), "dpc")
     assert err.value.where == "simulation.x0" and "closer than their row's margin" in err.value.what
+
+
+def test_a_coupling_output_constraint_is_split_by_7_28_and_never_violated():
+    t = builtin_table("four-tank-tracking")
+    t["tracking"]["constraints"] = [{"H": {"tank12": [1.0], "tank34": [1.0]}, "l": 4.0, "name": "y1 + y3 <= 4"}]
+    with pytest.raises(InputError, match=r"must be a coupling output, H_h y = H_h\^z z \(7.4\)"):
+        scenario_for(case_from_dict(t), "dpc")
+    # (7.4): the constrained outputs become coupling outputs (a third row of z that no neighbour's s reads)
+    for a in t["tracking"]["agents"]:
+        a["Cz"] = a["Cz"] + [[1.0, 0.0]]
+        a["Dz"] = a["Dz"] + [[0.0]]
+    for c in t["tracking"]["couplings"]:
+        c["L"] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
+    case = case_from_dict(t)
+    run = run_case(case, "dpc", keep_trajectories=1)
+    doc = run.document
+    row = [c for c in doc["constraints"] if c["kind"] == "coupling"][0]
+    assert row["agents"] == ["tank12", "tank34"] and row["violations"] == 0
+    y = run.result.records[0].extras["y"]
+    ltilde = run.design.agents[0].cons_ltilde[0]             # (7.26): 4 less the sets' supports
+    assert 1.0 < ltilde < 4.0
+    assert np.max(y.sum(axis=1)) <= 4.0
+    # it binds in the middle interval (2.42 + 1.5 > l~): the outputs settle on the tightened line
+    assert np.max(y.sum(axis=1)) == pytest.approx(ltilde, abs=0.02)
+    # the coupling constraint keeps both from their (7.39) set-points: reported as a stall, then resolved
+    assert doc["deadlocks"]["runs_with_stall"] == 1
+    _, sc = scenario_for(case, "dpc")
+    facs = tuple(lambda f=f: DPCAgent(*f.args, check_invariants=True) for f in sc.agent_factories)
+    import dataclasses
+
+    rec = dataclasses.replace(sc, agent_factories=facs)
+    from stochmpc.sim.network import InProcessAgents
+
+    agents = InProcessAgents(rec.agent_factories)
+    net = rec.network
+    router = Router([net.talks_to(j) for j in range(net.M)])
+    inboxes = router.route(agents.initial_outboxes())
+    x = rec.x0.copy()
+    A, B, _ = net.collective()
+    for _ in range(500):
+        res = [a.step(xi, ib) for a, xi, ib in zip(agents.agents, net.split(x), inboxes)]
+        inboxes = router.route([o for _, o in res])
+        x = A @ x + B @ np.concatenate([u for u, _ in res])
+        k = sum(a.references()["y"][-1][0] for a in agents.agents)     # k_{h,t+N-1} (7.27)
+        assert k <= ltilde + 1e-9                                         # (7.40)
+    assert max(v for a in agents.agents for r in a.residuals for v in r.values()) <= 1e-6

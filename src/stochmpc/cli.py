@@ -119,7 +119,7 @@ def _run_like(args, methods: list[str]) -> None:
         raise InputError("--animate", f"case {case.name!r} has no robots to animate (fleet cases of Chapters 7-8)")
     actors, cluster = None, None
     if args.agents_on_dask:
-        if case.network is None:
+        if case.network is None and case.tracking is None:
             raise InputError("--agents-on-dask", f"case {case.name!r} is not a network case: it has no agents")
         actors, cluster = _actor_client(args.scheduler)
     executor = None if actors is not None else _executor(args.scheduler)
@@ -133,7 +133,7 @@ def _run_like(args, methods: list[str]) -> None:
                 runs.append(run_case(case, m, runs=args.runs, steps=args.steps, seed=args.seed,
                                      workers=args.workers, executor=executor, progress=_progress_wanted(args),
                                      keep_trajectories=keep,
-                                     agents_on_dask=actors if get_method(m).family == "network" else None))
+                                     agents_on_dask=actors if get_method(m).family in ("network", "tracking") else None))
             except InputError as err:
                 # compare: a method without a design on this case is a result, not a failure of the others
                 if args.command != "compare" or (len(skipped) == len(methods) - 1 and not runs):
