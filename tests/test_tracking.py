@@ -20,6 +20,25 @@ from stochmpc.sim.network import Router
 from stochmpc.sim.tracking import TrackingScenario
 
 
+def _linear_loop(sc, steps, after_step=None):
+    """Run the agents of ``sc`` on the linear model (7.5) the theorem is about; returns the agents."""
+    from stochmpc.sim.network import InProcessAgents
+
+    agents = InProcessAgents(sc.agent_factories)
+    net = sc.network
+    router = Router([net.talks_to(j) for j in range(net.M)])
+    inboxes = router.route(agents.initial_outboxes())
+    x = sc.x0.copy()
+    A, B, _ = net.collective()
+    for _ in range(steps):
+        res = [a.step(xi, ib) for a, xi, ib in zip(agents.agents, net.split(x), inboxes)]
+        inboxes = router.route([o for _, o in res])
+        x = A @ x + B @ np.concatenate([u for u, _ in res])
+        if after_step is not None:
+            after_step(agents.agents)
+    return agents.agents
+
+
 def _audited(case_name, steps=None):
     """The case's scenario with agents that record the residuals of (7.28), (7.30), (7.31), (7.35), (7.36)."""
     case = builtin_case(case_name)
@@ -50,21 +69,10 @@ def test_four_tank_tracking_reaches_the_nearest_feasible_setpoint_and_keeps_ever
 @pytest.mark.parametrize("case_name", ["four-tank-tracking", "unicycles-3"])
 def test_theorem4_invariants_hold_at_every_step(case_name):
     _, sc = _audited(case_name)
-    from stochmpc.sim.network import InProcessAgents
-
-    agents = InProcessAgents(sc.agent_factories)
-    net = sc.network
-    router = Router([net.talks_to(j) for j in range(net.M)])
-    inboxes = router.route(agents.initial_outboxes())
-    x = sc.x0.copy()
-    A, B, _ = net.collective()
-    for _ in range(200 if case_name == "four-tank-tracking" else 80):
-        res = [a.step(xi, ib) for a, xi, ib in zip(agents.agents, net.split(x), inboxes)]
-        inboxes = router.route([o for _, o in res])
-        x = A @ x + B @ np.concatenate([u for u, _ in res])     # the linear model (7.5) the theorem is about
-    worst = max(v for a in agents.agents for r in a.residuals for v in r.values())
+    agents = _linear_loop(sc, 200 if case_name == "four-tank-tracking" else 80)
+    worst = max(v for a in agents for r in a.residuals for v in r.values())
     assert worst <= 1e-6
-    assert all(a.counts["fallback"] == 0 for a in agents.agents)
+    assert all(a.counts["fallback"] == 0 for a in agents)
 
 
 def test_unicycles_reach_their_goals_by_45s_without_collision_between_samples():
@@ -248,22 +256,14 @@ def test_a_coupling_output_constraint_is_split_by_7_28_and_never_violated():
     # the coupling constraint keeps both from their (7.39) set-points: reported as a stall, then resolved
     assert doc["deadlocks"]["runs_with_stall"] == 1
     _, sc = scenario_for(case, "dpc")
-    facs = tuple(lambda f=f: DPCAgent(*f.args, check_invariants=True) for f in sc.agent_factories)
     import dataclasses
 
-    rec = dataclasses.replace(sc, agent_factories=facs)
-    from stochmpc.sim.network import InProcessAgents
+    sc = dataclasses.replace(sc, agent_factories=tuple(lambda f=f: DPCAgent(*f.args, check_invariants=True)
+                                                       for f in sc.agent_factories))
 
-    agents = InProcessAgents(rec.agent_factories)
-    net = rec.network
-    router = Router([net.talks_to(j) for j in range(net.M)])
-    inboxes = router.route(agents.initial_outboxes())
-    x = rec.x0.copy()
-    A, B, _ = net.collective()
-    for _ in range(500):
-        res = [a.step(xi, ib) for a, xi, ib in zip(agents.agents, net.split(x), inboxes)]
-        inboxes = router.route([o for _, o in res])
-        x = A @ x + B @ np.concatenate([u for u, _ in res])
-        k = sum(a.references()["y"][-1][0] for a in agents.agents)     # k_{h,t+N-1} (7.27)
-        assert k <= ltilde + 1e-9                                         # (7.40)
-    assert max(v for a in agents.agents for r in a.residuals for v in r.values()) <= 1e-6
+    def k_within(agents):
+        k = sum(a.references()["y"][-1][0] for a in agents)     # k_{h,t+N-1} (7.27)
+        assert k <= ltilde + 1e-9                                 # (7.40)
+
+    agents = _linear_loop(sc, 500, k_within)
+    assert max(v for a in agents for r in a.residuals for v in r.values()) <= 1e-6

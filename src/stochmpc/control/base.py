@@ -54,6 +54,21 @@ class Controller(Protocol):
         """Input u_t for the measured state x_t."""
 
 
+class RemoteStep:
+    """``step_record`` for agents run remotely (Dask actors): one call returns the input, the outbox, the step's
+    info as a plain tuple and the seconds the step took on the worker."""
+
+    def step_record(self, x, inbox):
+        """``step`` for a remote caller: (u, outbox, (strategy, fallback, infeasible, cost), seconds)."""
+        import time
+
+        t0 = time.perf_counter()
+        u, out = self.step(x, inbox)
+        dt = time.perf_counter() - t0
+        i = self.info
+        return u, out, (i.strategy, i.fallback, i.infeasible, i.cost), dt
+
+
 class InfeasibleStart(ValueError):
     """The method's problem has no solution at the initial state (time 0)."""
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from .._checks import InputError
 from ..design.distributed import AgentDesign
-from .base import InfeasibleStart, StepInfo, accept_design, adopt_offline
+from .base import InfeasibleStart, RemoteStep, StepInfo, accept_design, adopt_offline
 from .qp import ParametricQP, condensed_cost, prediction_matrices
 
 ROW_TOL = 1e-6      # the solvers' feasibility tolerance: a shifted plan is admitted to it
@@ -90,7 +90,7 @@ def quadratic_features(rows: np.ndarray) -> np.ndarray:
     return Q.reshape(rows.shape[0], len(iu[0]))
 
 
-class DPSMPCAgent:
+class DPSMPCAgent(RemoteStep):
     """Agent i of ``dpsmpc``: the local problem (6.29) and the input (6.30).
 
     Parameters
@@ -347,17 +347,7 @@ class DPSMPCAgent:
             return None
         return z[:self._nv], z[self._nv:], float(val), "reset"
 
-    # ------------------------------------------------------------------ remote execution (Dask actors)
-    def step_record(self, x, inbox):
-        """``step`` for a remote caller: (u, outbox, info as a tuple, seconds)."""
-        import time
-
-        t0 = time.perf_counter()
-        u, out = self.step(x, inbox)
-        dt = time.perf_counter() - t0
-        i = self.info
-        return u, out, (i.strategy, i.fallback, i.infeasible, i.cost), dt
-
+    # ------------------------------------------------------------------ tests of the fallback
     def inject_failures(self, steps: int) -> None:
         """Make S1 and S2 both fail (as a solver failure would) for the next ``steps`` steps (tests of the fallback)."""
         remaining = [steps, steps]

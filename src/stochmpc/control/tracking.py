@@ -29,14 +29,14 @@ import numpy as np
 
 from .._checks import InputError
 from ..design.tracking import DPCAgentDesign
-from .base import InfeasibleStart, StepInfo, accept_design, adopt_offline
+from .base import InfeasibleStart, RemoteStep, StepInfo, accept_design, adopt_offline
 from .distributed import Message
 from .qp import ParametricQP, condensed_cost, prediction_matrices
 
 ROW_TOL = 1e-7
 
 
-class DPCAgent:
+class DPCAgent(RemoteStep):
     """Agent i of ``dpc``: the reference-output layer (7.29), the reference state layer (7.7) and the i-DPC (7.33).
 
     Parameters
@@ -409,17 +409,7 @@ class DPCAgent:
             self.residuals[-1]["7.28,7.30,7.31"] = float(np.max(G @ y - g))
         return y
 
-    # ------------------------------------------------------------------ remote execution (Dask actors)
-    def step_record(self, x, inbox):
-        """``step`` for a remote caller: (u, outbox, info as a tuple, seconds)."""
-        import time
-
-        t0 = time.perf_counter()
-        u, out = self.step(x, inbox)
-        dt = time.perf_counter() - t0
-        i = self.info
-        return u, out, (i.strategy, i.fallback, i.infeasible, i.cost), dt
-
+    # ------------------------------------------------------------------ traced steps (plots, remote execution)
     def step_traced(self, x, inbox):
         """``step_record`` plus what plots need: y~_t and the predicted outputs C x_hat_{t..t+N|t}."""
         y_now = self._y[0].copy()
