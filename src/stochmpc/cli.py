@@ -133,7 +133,7 @@ def _run_like(args, methods: list[str]) -> None:
                 runs.append(run_case(case, m, runs=args.runs, steps=args.steps, seed=args.seed,
                                      workers=args.workers, executor=executor, progress=_progress_wanted(args),
                                      keep_trajectories=keep,
-                                     agents_on_dask=actors if get_method(m).family in ("network", "tracking") else None))
+                                     agents_on_dask=actors if get_method(m).family in ("network", "tracking", "fleet") else None))
             except InputError as err:
                 # compare: a method without a design on this case is a result, not a failure of the others
                 if args.command != "compare" or (len(skipped) == len(methods) - 1 and not runs):

@@ -232,6 +232,31 @@ def _build_dpc(case):
     return design, factories
 
 
+def _build_dpsmpc_tracking(case):
+    """Chapter 8, fixed gains (8.48): one design per robot, once; one agent factory per robot."""
+    from ..control.stochastic_tracking import SDPCAgent
+    from ..design.stochastic_tracking import design_dpsmpc_tracking
+
+    spec = case.tracking
+    if spec is None or spec.fleet is None:
+        raise InputError("method", "dpsmpc-tracking controls a fleet of robots: it needs a [robots] case")
+    fo, c = spec.fleet, case.controller
+    rows = np.vstack([np.eye(2), -np.eye(2)])
+    robots = []
+    for i, a in enumerate(spec.network.agents):
+        # the design keeps the discs apart by radius + margin (room for what happens between samples)
+        robots.append({"name": a.name, "A": a.A, "B": a.B, "C": a.C, "W": fo["W"], "radius": fo["radii"][i] + fo["margin"],
+                       "input_rows": rows, "input_bounds": np.full(4, fo["u_max"]), "p_input": [fo["p_input"]] * 4})
+    o = spec.design
+    design = design_dpsmpc_tracking(robots, N=c.horizon, Q=o["Q"][0], R=o["R"][0], T=o.get("T", 100.0),
+                                    tightening=c.tightening, lam=o.get("lam", 0.99), faces=fo["faces"],
+                                    p_pair=fo["p_pair"], p_obstacle=fo["p_obstacle"], obstacles=fo["obstacles"],
+                                    terminal_noise_scale=c.terminal_noise_scale)
+    x0 = spec.network.split(spec.x0)
+    factories = tuple(partial(SDPCAgent, a, x0[i], spec.setpoints[i]) for i, a in enumerate(design.agents))
+    return design, factories
+
+
 METHODS: dict[str, Method] = {
     "psmpc": Method("psmpc", "Ch. 3",
                     "state feedback; additive white noise with known covariance, any support; gains optimised "
@@ -289,6 +314,13 @@ METHODS: dict[str, Method] = {
                   "no noise; robust tubes E_i against the couplings, boxes Z_i (Assumption 9), reference outputs "
                   "rate-limited by epsilon (7.30) inside Y_i (7.31), the coupling split (7.28); two small QPs per agent",
                   _build_dpc, family="tracking"),
+    "dpsmpc-tracking": Method("dpsmpc-tracking", "Ch. 8 (8.48)",
+                              "[robots] case with noise (robots.noise = W, possibly unbounded: gaussian or cantelli); "
+                              "robots with independent dynamics (8.1), |u|_inf <= u_max w.p. 1 - p_input (8.6b), "
+                              "probabilistic obstacle (8.29)-(8.32) and collision (8.35)-(8.38) avoidance on the outer "
+                              "r-gon (8.26), terminal rows (8.39)-(8.47), S1/S2 initialisation; fixed LQ gains, one "
+                              "QP per initialisation; plans broadcast within radio range",
+                              _build_dpsmpc_tracking, family="fleet"),
 }
 
 

@@ -32,10 +32,15 @@ def scenario_for(case: Case, method: str, steps: int | None = None, actors=None)
     case = case.for_method(method)
     sim = case.simulation
     steps = sim.steps if steps is None else as_int("--steps", steps, minimum=1, maximum=MAX_STEPS)
-    if (case.tracking is None) != (m.family != "tracking"):
+    if (case.tracking is None) != (m.family not in ("tracking", "fleet")):
         raise InputError("--method", f"{method} does not run on case {case.name!r}: tracking cases ([tracking], "
-                         "[robots]) are run by dpc, and dpc runs only on them")
+                         "[robots]) are run by dpc or dpsmpc-tracking, and those run only on them")
+    if m.family == "fleet":
+        return fleet_scenario(case, m, steps, actors)
     if m.family == "tracking":
+        if case.tracking.fleet is not None and np.any(case.tracking.fleet["W"]):
+            raise InputError("--method", "dpc is robust against the couplings only; this case has noise "
+                             "(robots.noise): use dpsmpc-tracking")
         return tracking_scenario(case, m, steps, actors)
     if m.family == "network":
         return network_scenario(case, m, steps, actors)
@@ -84,6 +89,25 @@ def tracking_scenario(case: Case, m, steps: int, actors=None):
     return design, sc
 
 
+def fleet_scenario(case: Case, m, steps: int, actors=None):
+    """(design, FleetScenario) of dpsmpc-tracking on a [robots] case."""
+    from ..sim.fleet import FleetScenario
+
+    design, factories = m.build(case)
+    spec = case.tracking
+    fo = spec.fleet
+    a0 = spec.network.agents[0]
+    obs = fo["obstacles"]
+    sc = FleetScenario(tuple(spec.network.names), factories, spec.x0, steps, spec.setpoints, a0.A, a0.B,
+                       tuple(fo["W"] for _ in spec.network.agents), np.array(fo["radii"]),
+                       np.array([c for c, _ in obs]).reshape(-1, 2), np.array([r for _, r in obs]),
+                       fo["p_pair"], fo["p_obstacle"], fo["p_input"], fo["u_max"], spec.plant, spec.tau,
+                       spec.substeps, spec.heading0, spec.v_min, fo["comm_range"], fo["message_loss"],
+                       spec.goal_tolerance, spec.deadlock_window, spec.deadlock_motion,
+                       case.simulation.constraints_from, actors, spec.area)
+    return design, sc
+
+
 def run_case(case: Case, method: str | None = None, *, runs: int | None = None, steps: int | None = None,
              seed: int | None = None, workers: int | None = None, executor=None, progress: bool = False,
              keep_trajectories: int = 0, agents_on_dask=None) -> CaseRun:
@@ -106,8 +130,15 @@ def run_case(case: Case, method: str | None = None, *, runs: int | None = None, 
     result = monte_carlo(scenario, runs, seed, workers=workers, executor=executor, progress=progress,
                          keep_trajectories=keep_trajectories)
     family = get_method(method).family
-    doc = result.document(case.name, method, strategies=family in ("psmpc", "network"), softened=family == "nominal")
-    if case.tracking is not None:
+    doc = result.document(case.name, method, strategies=family in ("psmpc", "network", "fleet"), softened=family == "nominal")
+    if case.tracking is not None and family == "fleet":
+        doc.update(fleet_fields(result, design, design_s))
+        for row, c in zip(doc["constraints"], scenario.constraints):
+            if c.agent is not None:
+                row["agent"] = scenario.names[c.agent]
+        for row, (i, j) in zip([r for r in doc["constraints"] if r["kind"] == "collision"], scenario.pairs):
+            row["agents"] = [scenario.names[i], scenario.names[j]]
+    elif case.tracking is not None:
         doc.update(tracking_fields(case, result, design, design_s))
         doc["strategy_counts"] = None
         net = case.tracking.network
@@ -200,6 +231,57 @@ def tracking_fields(case: Case, result: MonteCarloResult, design, design_s: floa
     return out
 
 
+def fleet_fields(result: MonteCarloResult, design, design_s: float) -> dict:
+    """Contract §6 fields of a fleet run: collision rates with intervals per robot pair and robot-obstacle pair."""
+    from ..sim.stats import clopper_pearson
+
+    sc = result.scenario
+    extras = [e for e in result.extras if e is not None]
+    runs = len(extras)
+    names = list(sc.names)
+    rows = []
+
+    def entry(between, p, hits, gaps):
+        lo, hi = clopper_pearson(hits, runs)
+        return {"between": between, "p": p, "collision_rate": hits / runs, "collision_rate_ci95": [lo, hi],
+                "min_distance": float(min(gaps))}
+
+    for k, (i, j) in enumerate(sc.pairs):
+        rows.append(entry([names[i], names[j]], sc.p_pair, sum(bool(e["pair_collided"][k]) for e in extras),
+                          [e["pair_min"][k] for e in extras]))
+    for i, n in enumerate(names):
+        for h in range(len(sc.obstacle_radii)):
+            rows.append(entry([n, f"obstacle {h + 1}"], sc.p_obstacle,
+                              sum(bool(e["obstacle_collided"][i][h]) for e in extras),
+                              [e["obstacle_min"][i][h] for e in extras]))
+    steps = result.runs * sc.steps
+
+    def quant(hist, maximum):
+        if hist is None or int(hist.sum()) == 0:
+            return None
+        return {"median": 1e3 * result.step_time_quantile(0.5, hist), "p95": 1e3 * result.step_time_quantile(0.95, hist),
+                "max": 1e3 * maximum}
+
+    any_collision = sum(any(e["pair_collided"]) or any(any(r) for r in e["obstacle_collided"]) for e in extras)
+    lo, hi = clopper_pearson(any_collision, runs)
+    dead = [dict(d, run=r) for r, e in enumerate(extras) for d in e["deadlocks"]]
+    return {"agents": names, "collisions": rows,
+            "runs_with_any_collision": {"rate": any_collision / runs, "ci95": [lo, hi]},
+            "goal_reached": {n: sum(e["goal_reached"][i] for e in extras) / runs for i, n in enumerate(names)},
+            "all_goals_reached": sum(all(e["goal_reached"]) for e in extras) / runs,
+            "time_to_goal_s": {n: (None if any(e["time_to_goal_s"][i] is None for e in extras)
+                                   else max(e["time_to_goal_s"][i] for e in extras)) for i, n in enumerate(names)},
+            "deadlocks": {"runs_with_deadlock": sum(any(not d["resolved"] for d in e["deadlocks"]) for e in extras),
+                          "runs_with_stall": sum(bool(e["deadlocks"]) for e in extras), "events": dead[:20]},
+            "agent_step_time_ms": quant(result.agent_time_hist, result.agent_time_max),
+            "network_step_time_ms": quant(result.time_hist, result.time_max),
+            "messages_per_step": result.messages / steps, "message_floats_per_step": result.message_floats / steps,
+            "design_time_s": design_s,
+            "design": {"trace_Xbar": design.trace_Xbar, "faces": int(design.agents[0].faces.shape[0]),
+                       "lambda": design.agents[0].lam, "comm_range": sc.comm_range, "message_loss": sc.message_loss,
+                       "plant": sc.plant, "tau": sc.tau}}
+
+
 def _check_start_network(scenario) -> None:
     from ..sim.network import InProcessAgents, Router
 
@@ -248,10 +330,19 @@ def reference_rows(case: Case, runs: list[CaseRun]) -> list[dict]:
 
 def _check_start(scenario) -> None:
     """Fail early, as a user error, when the problem is infeasible at x0."""
+    from ..sim.fleet import FleetScenario
     from ..sim.tracking import TrackingScenario, check_start
 
     if isinstance(scenario, TrackingScenario):
         return check_start(scenario)
+    if isinstance(scenario, FleetScenario):
+        agents = [f() for f in scenario.agent_factories]
+        for a, x in zip(agents, scenario.x0.reshape(len(agents), -1)):
+            try:
+                a.step(x, [])
+            except InfeasibleStart as err:
+                raise InputError("simulation.x0", str(err).split(": ", 1)[-1]) from None
+        return None
     if isinstance(scenario, NetworkScenario):
         return _check_start_network(scenario)
     ctrl = scenario.controller_factory()

@@ -471,7 +471,7 @@ def _network_case(data: dict, default_name: str) -> Case:
 
 
 TRACKING_CONTROLLER_KEYS = {"method", "horizon", "Q", "R", "T", "gamma", "epsilon", "reference_weight", "z_fraction",
-                            "terminal_share", "gain", "gain_R"}
+                            "terminal_share", "gain", "gain_R", "tightening", "lam", "terminal_noise_scale"}
 
 
 def _tracking_case(data: dict, default_name: str) -> Case:
@@ -490,8 +490,14 @@ def _tracking_case(data: dict, default_name: str) -> Case:
     ctrl = _table(data, "controller", required=False) or {}
     _unknown_keys(ctrl, TRACKING_CONTROLLER_KEYS, "controller")
     method = ctrl.get("method", "dpc")
-    if method != "dpc":
-        raise InputError("controller.method", f"a tracking case is run by 'dpc', got {method!r}")
+    if method not in ("dpc", "dpsmpc-tracking"):
+        raise InputError("controller.method", f"a tracking case is run by 'dpc' or 'dpsmpc-tracking', got {method!r}")
+    tight = ctrl.get("tightening", "gaussian")
+    if tight not in ("gaussian", "cantelli"):
+        raise InputError("controller.tightening", f"must be 'gaussian' or 'cantelli', got {tight!r}")
+    tns = as_scalar("controller.terminal_noise_scale", ctrl.get("terminal_noise_scale", 1.0))
+    if tns < 1:
+        raise InputError("controller.terminal_noise_scale", f"must be >= 1 (W_bar >= W), got {tns:g}")
     horizon = as_int("controller.horizon", ctrl.get("horizon", 3), minimum=1, maximum=MAX_HORIZON)
     gain = ctrl.get("gain", "auto")
     if gain not in ("auto", "lq", "lmi"):
@@ -500,8 +506,11 @@ def _tracking_case(data: dict, default_name: str) -> Case:
     R = [weight_matrix("controller.R", ctrl.get("R", 1.0), a.m, definite=True) for a in net.agents]
     options = {"T": ctrl.get("T", 1.0), **design_options(ctrl), "N": horizon, "gain": gain, "Q": Q, "R": R,
                "tau": spec.tau, **spec.design}
+    if "lam" in ctrl:
+        options["lam"] = as_scalar("controller.lam", ctrl["lam"], positive=True)
     spec = dataclasses.replace(spec, design=options)
-    controller = ControllerSpec(method="dpc", horizon=horizon, Q=sla.block_diag(*Q), R=sla.block_diag(*R))
+    controller = ControllerSpec(method=method, horizon=horizon, Q=sla.block_diag(*Q), R=sla.block_diag(*R),
+                                tightening=tight, terminal_noise_scale=tns)
     sim_t = dict(_table(data, "simulation", required=False) or {})
     sim_t.setdefault("runs", 1)
     sim_t["x0"] = spec.x0.tolist()

@@ -16,8 +16,10 @@ from ..network import CollisionPair, CouplingConstraint, InteractionNetwork, Out
 TRACKING_KEYS = {"tau", "goal_tolerance", "deadlock_window_s", "deadlock_motion", "agents", "couplings", "constraints"}
 AGENT_KEYS = {"name", "A", "B", "C", "Cz", "Dz", "E", "x_lower", "x_upper", "u_lower", "u_upper", "x0", "setpoints"}
 ROBOT_KEYS = {"area", "tau", "radius", "v_max", "a_max", "substeps", "v_min", "goal_tolerance", "deadlock_window_s",
-              "deadlock_motion", "fleet", "pair_rotation"}
+              "deadlock_motion", "fleet", "pair_rotation", "plant", "noise", "u_max", "p_input", "p_pair", "faces",
+              "comm_range", "message_loss", "obstacles", "p_obstacle", "circle", "point", "margin"}
 FLEET_KEYS = {"name", "start", "goal", "heading", "radius", "setpoints"}
+CIRCLE_KEYS = {"robots", "radius", "centre"}
 DESIGN_KEYS = ("T", "gamma", "epsilon", "reference_weight", "z_fraction", "terminal_share", "gain_R")
 
 
@@ -38,6 +40,7 @@ class TrackingSpec:
     deadlock_motion: float = 0.5
     design: dict = field(default_factory=dict)
     area: tuple | None = None
+    fleet: dict | None = None         # robots: the Chapter 8 options (noise, chance levels, obstacles, radio)
 
     @property
     def y0(self) -> np.ndarray:
@@ -156,20 +159,56 @@ def unicycle_model(tau: float):
     return A, B, C
 
 
+def circle_fleet(c) -> list[dict]:
+    """``[robots.circle]``: n robots evenly on a circle, each going to the antipodal point."""
+    _keys(c, CIRCLE_KEYS, "robots.circle")
+    n = as_int("robots.circle.robots", c.get("robots"), minimum=2, maximum=4096)
+    rc = as_scalar("robots.circle.radius", c.get("radius"), positive=True)
+    centre = _vec("robots.circle.centre", c.get("centre", [0.0, 0.0]), 2)
+    ang = 2 * np.pi * np.arange(n) / n
+    pts = centre + rc * np.column_stack([np.cos(ang), np.sin(ang)])
+    return [{"name": f"r{k + 1}", "start": pts[k].tolist(), "goal": pts[(k + n // 2) % n].tolist() if n % 2 == 0
+             else (2 * centre - pts[k]).tolist()} for k in range(n)]
+
+
+def _noise(where, v, n=4) -> np.ndarray:
+    if np.ndim(v) == 0:
+        s = as_scalar(where, v, nonnegative=True)
+        return s * np.eye(n)
+    from .._checks import check_covariance
+
+    return check_covariance(where, _mat(where, v), n)
+
+
 def _parse_robots(r) -> TrackingSpec:
     _keys(r, ROBOT_KEYS, "robots")
     tau = as_scalar("robots.tau", r.get("tau", 0.5), positive=True)
-    area = _vec("robots.area", r.get("area", [130.0, 80.0]), 2)
-    if np.any(area <= 0):
+    area = _vec("robots.area", r["area"], 2) if "area" in r else None
+    if area is not None and np.any(area <= 0):
         raise InputError("robots.area", "width and height must be > 0")
     v_max = as_scalar("robots.v_max", r.get("v_max", 8.0), positive=True)
     a_max = as_scalar("robots.a_max", r.get("a_max", 10.0), positive=True)
     radius = r.get("radius", 3.75)
-    fleet = r.get("fleet")
+    point = r.get("point", False)
+    if not isinstance(point, bool):
+        raise InputError("robots.point", "must be true or false")
+    if "circle" in r:
+        if "fleet" in r:
+            raise InputError("robots.circle", "give [robots.circle] or [[robots.fleet]], not both")
+        fleet = circle_fleet(r["circle"])
+    else:
+        fleet = r.get("fleet")
     if not isinstance(fleet, list) or not fleet:
         raise InputError("robots.fleet", "give at least one [[robots.fleet]] robot")
     A, B, C = unicycle_model(tau)
+    obstacles = []
+    for k, o in enumerate(r.get("obstacles", [])):
+        w = f"robots.obstacles[{k}]"
+        _keys(o, {"centre", "radius"}, w)
+        orad = as_scalar(f"{w}.radius", o.get("radius"), positive=True)
+        obstacles.append((_vec(f"{w}.centre", o.get("centre"), 2), orad))
     agents, x0, sps, heads, radii, starts = [], [], [], [], {}, []
+    big = np.array([1e9, 1e9])
     for k, f in enumerate(fleet):
         w = f"robots.fleet[{k}]"
         _keys(f, FLEET_KEYS, w)
@@ -177,26 +216,30 @@ def _parse_robots(r) -> TrackingSpec:
         if not isinstance(name, str) or not name:
             raise InputError(f"{w}.name", "must be a non-empty string")
         rad = as_scalar(f"{w}.radius", f.get("radius", radius))
-        if rad <= 0:
-            raise InputError(f"{w}.radius", "a robot radius must be > 0")
+        if rad <= 0 and not (point and rad == 0):
+            raise InputError(f"{w}.radius", "a robot radius must be > 0 (a point robot: radius = 0 with point = true)")
         start = _vec(f"{w}.start", f.get("start"), 2)
         if "setpoints" in f:
             sp = _setpoints(f"{w}.setpoints", f["setpoints"], 2)
         else:
             sp = ((0, tuple(_vec(f"{w}.goal", f.get("goal"), 2).tolist())),)
+        box = area if area is not None else big
         for pos, where in [(start, f"{w}.start")] + [(np.array(y), f"{w}.goal") for _, y in sp]:
-            if np.any(pos < rad) or np.any(pos > area - rad):
+            if area is not None and (np.any(pos < rad) or np.any(pos > box - rad)):
                 raise InputError(where, f"robot {name!r} (radius {rad:g}) must lie inside the {area[0]:g} x "
                                  f"{area[1]:g} area")
+            for h, (c, orad) in enumerate(obstacles):
+                if np.hypot(*(pos - c)) < rad + orad:
+                    raise InputError(where, f"robot {name!r} at {pos.tolist()} lies inside obstacle {h + 1}")
         for j, (other, orad) in enumerate(starts):
-            if np.hypot(*(start - other)) < rad + orad:
+            if np.hypot(*(start - other)) < max(rad + orad, 1e-9):
                 raise InputError(f"{w}.start", f"robot {name!r} overlaps robot {agents[j].name!r} at the start")
         starts.append((start, rad))
-        lower = [rad, -v_max, rad, -v_max]
-        upper = [area[0] - rad, v_max, area[1] - rad, v_max]
+        lower = [rad, -v_max, rad, -v_max] if area is not None else [-1e9, -v_max, -1e9, -v_max]
+        upper = [box[0] - rad, v_max, box[1] - rad, v_max]
         agents.append(_prefixed(w, lambda name=name, lower=lower, upper=upper: TrackingSubsystem(
             name, A, B, C, lower, upper, [-a_max, -a_max], [a_max, a_max])))
-        radii[name] = rad
+        radii[name] = max(rad, 1e-12)
         x0.append([start[0], 0.0, start[1], 0.0])
         sps.append(sp)
         goal = np.array(sp[0][1])
@@ -205,14 +248,34 @@ def _parse_robots(r) -> TrackingSpec:
     pairs = tuple(CollisionPair(a, b) for i, a in enumerate(names) for b in names[i + 1:])
     net = _prefixed("robots", lambda: InteractionNetwork(tuple(agents), pairs=pairs, radii=radii))
     share = as_scalar("robots.pair_rotation", r.get("pair_rotation", 1.0), positive=True)
-    return TrackingSpec(net, np.array(x0, dtype=float).ravel(), tuple(sps), "unicycle", tau,
+    plant = r.get("plant", "unicycle")
+    if plant not in ("unicycle", "linear"):
+        raise InputError("robots.plant", f"must be 'unicycle' (7.49) or 'linear' (the model (7.52)), got {plant!r}")
+    fleet_opts = {"W": _noise("robots.noise", r.get("noise", 0.0)),
+                  "u_max": as_scalar("robots.u_max", r.get("u_max", a_max), positive=True),
+                  "p_input": r.get("p_input", 0.1), "p_pair": r.get("p_pair", 0.3),
+                  "p_obstacle": r.get("p_obstacle", 0.2), "faces": r.get("faces", 16),
+                  "comm_range": (float("inf") if "comm_range" not in r
+                                 else as_scalar("robots.comm_range", r["comm_range"], positive=True)),
+                  "message_loss": as_scalar("robots.message_loss", r.get("message_loss", 0.0), nonnegative=True),
+                  "obstacles": obstacles, "radii": [max(radii[n], 0.0) if not point else 0.0 for n in names],
+                  "margin": as_scalar("robots.margin", r.get("margin", 0.0), nonnegative=True)}
+    if fleet_opts["message_loss"] >= 1:
+        raise InputError("robots.message_loss", "a probability of losing a message must lie in [0, 1)")
+    for key in ("p_input", "p_pair", "p_obstacle"):
+        from .._checks import check_probability
+
+        fleet_opts[key] = check_probability(f"robots.{key}", fleet_opts[key])
+    fleet_opts["faces"] = as_int("robots.faces", fleet_opts["faces"], minimum=3, maximum=4096)
+    return TrackingSpec(net, np.array(x0, dtype=float).ravel(), tuple(sps), plant, tau,
                         substeps=as_int("robots.substeps", r.get("substeps", 20), minimum=1, maximum=10_000),
                         heading0=tuple(heads), v_min=as_scalar("robots.v_min", r.get("v_min", 0.5), positive=True),
                         goal_tolerance=as_scalar("robots.goal_tolerance", r.get("goal_tolerance", 1.0), positive=True),
                         deadlock_window=max(1, int(round(as_scalar("robots.deadlock_window_s",
                                                                    r.get("deadlock_window_s", 10.0), positive=True) / tau))),
                         deadlock_motion=as_scalar("robots.deadlock_motion", r.get("deadlock_motion", 0.5), positive=True),
-                        design={"pair_rotation": share}, area=tuple(area.tolist()))
+                        design={"pair_rotation": share}, area=None if area is None else tuple(area.tolist()),
+                        fleet=fleet_opts)
 
 
 def design_options(controller: dict) -> dict:

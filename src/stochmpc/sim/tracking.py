@@ -82,7 +82,7 @@ class TrackingScenario:
         return simulate_tracking(self, seed, keep_trajectory)
 
 
-def _unicycle_rhs(state, acc, v_min):
+def unicycle_rhs(state, acc, v_min):
     """(7.49) with the linearising loop (7.51) evaluated at the current heading and speed."""
     phi, v = state[:, 2], state[:, 3]
     c, s = np.cos(phi), np.sin(phi)
@@ -92,7 +92,7 @@ def _unicycle_rhs(state, acc, v_min):
     return np.column_stack([v * c, v * s, omega, a])
 
 
-def _eta(state) -> np.ndarray:
+def eta(state) -> np.ndarray:
     """The measured (x, x', y, y') of every robot (7.50)."""
     phi, v = state[:, 2], state[:, 3]
     return np.column_stack([state[:, 0], v * np.cos(phi), state[:, 1], v * np.sin(phi)])
@@ -151,10 +151,10 @@ def simulate_tracking(sc: TrackingScenario, seed, keep_trajectory: bool = False)
                 acc = u[t].reshape(M, 2)
                 h = sc.tau / sc.substeps
                 for _ in range(sc.substeps):
-                    k1 = _unicycle_rhs(robot, acc, sc.v_min)
-                    k2 = _unicycle_rhs(robot + 0.5 * h * k1, acc, sc.v_min)
-                    k3 = _unicycle_rhs(robot + 0.5 * h * k2, acc, sc.v_min)
-                    k4 = _unicycle_rhs(robot + h * k3, acc, sc.v_min)
+                    k1 = unicycle_rhs(robot, acc, sc.v_min)
+                    k2 = unicycle_rhs(robot + 0.5 * h * k1, acc, sc.v_min)
+                    k3 = unicycle_rhs(robot + 0.5 * h * k2, acc, sc.v_min)
+                    k4 = unicycle_rhs(robot + h * k3, acc, sc.v_min)
                     robot = robot + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
                     if pairs:
                         gap = np.array([np.hypot(*(robot[i, :2] - robot[j, :2])) for i, j in pairs]) - radii
@@ -162,7 +162,7 @@ def simulate_tracking(sc: TrackingScenario, seed, keep_trajectory: bool = False)
                         collided_at[:, t] |= gap < 0
                     if fine is not None:
                         fine.append(robot[:, :2].copy())
-                x[t + 1] = _eta(robot).ravel()
+                x[t + 1] = eta(robot).ravel()
             if pairs and robot is None:
                 ys = (C @ x[t + 1]).reshape(M, -1)
                 gap = np.array([np.hypot(*(ys[i] - ys[j])) for i, j in pairs]) - radii
@@ -180,7 +180,7 @@ def simulate_tracking(sc: TrackingScenario, seed, keep_trajectory: bool = False)
     rec.agent_step_times = agent_times.ravel()
     rec.messages, rec.message_floats = router.messages, router.floats
     rec.extras = {"pair_min": pair_min.tolist(), "pair_collided": collided_at.any(axis=1).tolist(),
-                  **_goals(sc, y, net)}
+                  **goals_reached(sc, y, net.names, net.offsets("p"))}
     if keep_trajectory:
         rec.extras.update({"y": y, "y_ref": y_ref, "plans": np.array(plans),
                            "fine": None if fine is None else np.array(fine)})
@@ -198,14 +198,16 @@ def _schedule(sc: TrackingScenario, t: int, which: str = "setpoints") -> np.ndar
     return np.concatenate(out)
 
 
-def _goals(sc: TrackingScenario, y: np.ndarray, net) -> dict:
-    """Per agent: reached its (nearest feasible) final goal, when, and deadlocks (stopped short for a window)."""
-    offp = net.offsets("p")
+def goals_reached(sc, y: np.ndarray, names: list, offp) -> dict:
+    """Per agent: reached its (nearest feasible) final goal, when, and deadlocks (stopped short for a window).
+
+    ``sc`` needs ``steps``, ``tau``, ``nearest``, ``goal_tolerance``, ``deadlock_window`` and ``deadlock_motion``.
+    """
     steps = sc.steps
     goal = _schedule(sc, steps - 1, "nearest")
     goal_at = np.vstack([_schedule(sc, t, "nearest") for t in range(steps)] + [goal])
     reached, when, deadlocks = [], [], []
-    for i in range(net.M):
+    for i in range(len(names)):
         sl = slice(offp[i], offp[i + 1])
         dist = np.linalg.norm(y[:, sl] - goal[sl], axis=1)
         near = dist <= sc.goal_tolerance
@@ -228,7 +230,7 @@ def _goals(sc: TrackingScenario, y: np.ndarray, net) -> dict:
             if still and off_goal and _stable_setpoint(sc, i, t - w, t):
                 moved = np.flatnonzero(np.linalg.norm(y[t:, sl] - y[t, sl], axis=1) >= sc.deadlock_motion)
                 until = None if moved.size == 0 else t + int(moved[0])
-                deadlocks.append({"agent": net.agents[i].name, "since_s": (t - w) * sc.tau,
+                deadlocks.append({"agent": names[i], "since_s": (t - w) * sc.tau,
                                   "until_s": None if until is None else until * sc.tau, "resolved": until is not None,
                                   "distance_to_goal": float(np.linalg.norm(y[t, sl] - goal_at[t, sl]))})
                 if until is None:

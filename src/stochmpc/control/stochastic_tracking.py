@@ -1,0 +1,455 @@
+"""Agents of stochastic distributed predictive control for tracking (thesis Chapter 8, fixed gains (8.48)),
+method ``dpsmpc-tracking``: robots with probabilistic obstacle and collision avoidance (§8.3).
+
+``step(x_i, inbox) -> (u_i, outbox)``. The inbox holds what the robots in radio range broadcast at the previous
+step (the simulator decides who is in range, see :mod:`stochmpc.sim.fleet`): their virtual reference z~, their
+predicted mean positions z_bar_{t-1..t+N-1|t-1}, the output variances Z of (8.13) over the same times, and their
+radius. Per step agent i
+
+1. builds, from its own previous plan and the neighbours' (a neighbour not heard this step is used with its last
+   plan shifted, for at most ``memory`` steps), the rows of (8.32) and (8.38) along the horizon with the face of
+   largest margin (8.31)/(8.37), and the terminal rows (8.44), (8.47) on z~;
+2. solves the i-pSMPC problem (8.48) for both initialisations of §8.2.3, S1 (x_bar_t = x_t, X_t = 0) and S2
+   (the previous prediction), and keeps the cheaper admissible one (J_m + J_v, (8.10)-(8.11));
+3. applies (8.49) and broadcasts its new plan.
+
+With the gain fixed, the variances X_{t+k} = F^k X_t F^k' + X_k^0 are affine in X_t, so every tightening and
+the whole of J_v are affine maps of the packed X_t, built once. On a solver failure of both the shifted plan
+(the recursive-feasibility candidate) is applied and counted.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import daqp
+import numpy as np
+
+from .._checks import InputError
+from ..design.stochastic_tracking import SDPCAgentDesign
+from .base import InfeasibleStart, RemoteStep, StepInfo, accept_design, adopt_offline
+from .qp import prediction_matrices
+
+BROADCAST = -1        # receiver of a broadcast message: whoever is in range
+ROW_TOL = 1e-6        # DAQP's primal tolerance: a plan may miss a row by this much
+ROW_MARGIN = 2e-6     # coupling rows are asked with this margin, so that the plan they produce, missed by at most
+                      # ROW_TOL, still leaves delta >= 0 next step: round-off cannot accumulate into infeasibility
+EQUALITY = 5          # DAQP sense: active and immutable (an equality row)
+
+
+class Plan(NamedTuple):
+    """A robot's broadcast: z~, positions and packed output variances over t-1+k, k = 0..N, and its radius."""
+
+    z_tilde: np.ndarray
+    positions: np.ndarray      # (N + 1, 2)
+    variances: np.ndarray      # (N + 1, 3): Z_xx, Z_xy, Z_yy
+    radius: float
+    sent: int                  # step at which it was sent
+
+
+def _tri_index(n):
+    return np.triu_indices(n)
+
+
+def _pack(X):
+    return X[_tri_index(X.shape[0])]
+
+
+def _features(rows: np.ndarray) -> np.ndarray:
+    """q with r' X r = q @ pack(X) for every row r (off-diagonal entries counted twice)."""
+    n = rows.shape[1]
+    iu = _tri_index(n)
+    outer = rows[:, :, None] * rows[:, None, :]
+    q = outer[:, iu[0], iu[1]] * np.where(iu[0] == iu[1], 1.0, 2.0)
+    return q
+
+
+class SDPCAgent(RemoteStep):
+    """Robot i of ``dpsmpc-tracking``: the i-pSMPC problem (8.48) with probabilistic avoidance rows.
+
+    Parameters
+    ----------
+    design : SDPCAgentDesign
+    start : array_like
+        The initial state (initialisation I-IV of §8.4: z~_0 = z_0, z_bar_{k|0} = z_0, X_{0|0} = 0).
+    setpoints : sequence of (step, goal)
+        z_G^[i], piecewise constant.
+    memory : int
+        Steps a neighbour's last plan is used (shifted) when its message is lost.
+    """
+
+    method = "dpsmpc-tracking"
+    measures = "state"
+
+    def __init__(self, design: SDPCAgentDesign, start, setpoints, memory: int | None = None):
+        self.design = accept_design(design, SDPCAgentDesign, "stochmpc.design.stochastic_tracking")
+        self.index, self.name = design.index, design.name
+        self._x0 = np.asarray(start, dtype=float)
+        sp = sorted((int(k), np.asarray(g, dtype=float).reshape(-1)) for k, g in setpoints)
+        if not sp or sp[0][0] != 0 or any(g.size != design.C.shape[0] for _, g in sp):
+            raise InputError("setpoints", f"robot {self.name!r}: set-points from step 0 with {design.C.shape[0]} entries")
+        self._setpoints = sp
+        self.memory = design.N if memory is None else int(memory)
+        adopt_offline(self, "dpsmpc-tracking-agent", self._build_offline)
+        self.info = StepInfo()
+        self.reset()
+
+    # ------------------------------------------------------------------ offline
+    def _build_offline(self) -> None:
+        d = self.design
+        n, m, N = d.n, d.m, d.N
+        p = d.C.shape[0]
+        pred = prediction_matrices(d.A, d.B, d.K, N)      # u_bar = K x_bar + v
+        self._pred = pred
+        nv = N * m
+        nth = nv + p
+        self._nv, self._nth = nv, nth
+        # J_m (8.11a) in theta = (v, z~): residuals E theta + E0 x_bar_t against the reference M z~
+        H = np.zeros((nth, nth))
+        Fx = np.zeros((nth, n))
+        Yx = np.zeros((n, n))
+        blocks = [(pred.Gx[k], pred.Ox[k], d.Mx, d.Q if k < N else d.P) for k in range(N + 1)]
+        blocks += [(pred.Gu[k], pred.Ou[k], d.Mu, d.R) for k in range(N)]
+        for G, O, Mref, Wt in blocks:
+            E = np.hstack([G, -Mref])
+            H += 2 * E.T @ Wt @ E
+            Fx += 2 * E.T @ Wt @ O
+            Yx += O.T @ Wt @ O
+        S = np.hstack([np.zeros((p, nv)), np.eye(p)])
+        H += 2 * S.T @ d.T @ S
+        self._H, self._Fx, self._Yx = 0.5 * (H + H.T), Fx, Yx
+        self._Fg = -2 * S.T @ d.T
+        # J_v (8.11b) = tr(Lam X_t) + c0 with X_k = F^k X_t F^k' + X0_k
+        F = d.A + d.B @ d.K
+        QK = d.Q + d.K.T @ d.R @ d.K
+        Fk = [np.linalg.matrix_power(F, k) for k in range(N + 1)]
+        X0 = [np.zeros((n, n))]
+        for _ in range(N):
+            X0.append(F @ X0[-1] @ F.T + d.BwWBw)           # (8.13)
+        Lam = sum(Fk[k].T @ QK @ Fk[k] for k in range(N)) + Fk[N].T @ d.P @ Fk[N]
+        self._lam = _pack(0.5 * (Lam + Lam.T)) * np.where(np.equal(*_tri_index(n)), 1.0, 2.0)
+        self._c0 = float(sum(np.trace(QK @ X0[k]) for k in range(N)) + np.trace(d.P @ X0[N]))
+        self._Fk, self._X0 = Fk, X0
+        # tightenings as affine maps of pack(X_t): input rows (8.6b) at k = 0..N-1, state rows (8.6a)
+        cK = d.input_rows @ d.K
+        self._in_q = np.vstack([_features(cK @ Fk[k]) for k in range(N)])            # (N*ns, tri)
+        self._in_s = np.concatenate([np.einsum("ij,jk,ik->i", cK, X0[k], cK) for k in range(N)])
+        self._st_q = np.vstack([_features(d.state_rows @ Fk[k]) for k in range(N)]) if len(d.state_rows) else None
+        self._st_s = (np.concatenate([np.einsum("ij,jk,ik->i", d.state_rows, X0[k], d.state_rows) for k in range(N)])
+                      if len(d.state_rows) else None)
+        # output variances Z_k = C X_k C' packed (3 per k), for the broadcast
+        Cr = [d.C[0], d.C[1]]
+        zq = []
+        zs = []
+        for k in range(N + 1):
+            for a, b in ((0, 0), (0, 1), (1, 1)):
+                ra, rb = Cr[a] @ Fk[k], Cr[b] @ Fk[k]
+                sym = 0.5 * (np.outer(ra, rb) + np.outer(rb, ra))
+                zq.append(_pack(sym) * np.where(np.equal(*_tri_index(n)), 1.0, 2.0))
+                zs.append(float(Cr[a] @ X0[k] @ Cr[b]))
+        self._zq, self._zs = np.array(zq), np.array(zs)
+        # the fixed rows: inputs along the horizon, the terminal equality (8.39), (8.18)/(8.40) on z~
+        ns = len(d.input_rows)
+        in_rows = [np.hstack([d.input_rows @ pred.Gu[k], np.zeros((ns, p))]) for k in range(N)]
+        in_x0 = [d.input_rows @ pred.Ou[k] for k in range(N)]
+        self._in_G = np.vstack(in_rows) if ns else np.zeros((0, nth))
+        self._in_G0 = np.vstack(in_x0) if ns else np.zeros((0, n))
+        self._in_b = np.tile(d.input_bounds, N)
+        self._in_f = np.tile(d.f_input, N)
+        nr = len(d.state_rows)
+        if nr:
+            self._st_G = np.vstack([np.hstack([d.state_rows @ pred.Gx[k], np.zeros((nr, p))]) for k in range(N)])
+            self._st_G0 = np.vstack([d.state_rows @ pred.Ox[k] for k in range(N)])
+            self._st_b = np.tile(d.state_bounds, N)
+            self._st_f = np.tile(d.f_state, N)
+        self._eq_G = np.hstack([pred.Gx[N], -d.Mx])                                  # (8.39)
+        self._eq_G0 = pred.Ox[N]
+        # (8.18)/(8.40): M z~ in lambda (X_bar_set x U_bar_set), steady-state tightening with X_bar, U_bar
+        Ubar = d.K @ d.Xbar @ d.K.T
+        term_G, term_b = [], []
+        if ns:
+            tight = d.input_bounds - np.sqrt(np.einsum("ij,jk,ik->i", d.input_rows, Ubar, d.input_rows)) * d.f_input
+            term_G.append(np.hstack([np.zeros((ns, nv)), d.input_rows @ d.Mu]))
+            term_b.append(d.lam * tight)
+        if nr:
+            tight = d.state_bounds - np.sqrt(np.einsum("ij,jk,ik->i", d.state_rows, d.Xbar, d.state_rows)) * d.f_state
+            term_G.append(np.hstack([np.zeros((nr, nv)), d.state_rows @ d.Mx]))
+            term_b.append(d.lam * tight)
+        self._term_G = np.vstack(term_G) if term_G else np.zeros((0, nth))
+        self._term_b = np.concatenate(term_b) if term_b else np.zeros(0)
+        Zbar = d.C @ d.Xbar @ d.C.T
+        self._zbar_faces = np.sqrt(np.einsum("ij,jk,ik->i", d.faces, Zbar, d.faces))    # sqrt(h' Z_bar h)
+        self._Zbar_packed = np.array([Zbar[0, 0], Zbar[0, 1], Zbar[1, 1]])
+        # the mean positions along the horizon as maps of (theta, x_bar_t), k = 0..N
+        self._pos_G = np.array([np.hstack([d.C @ pred.Gx[k], np.zeros((p, p))]) for k in range(N + 1)])
+        self._pos_G0 = np.array([d.C @ pred.Ox[k] for k in range(N + 1)])
+        self._F = F
+        # the rows that do not depend on the neighbours, stacked once: inputs, states (with their variance
+        # tightening, first), then the terminal rows (8.18)/(8.40)
+        fixed_G, fixed_G0, fixed_b = [self._in_G], [self._in_G0], [self._in_b]
+        tq, ts, tf = [self._in_q], [self._in_s], [self._in_f]
+        if nr:
+            fixed_G.append(self._st_G)
+            fixed_G0.append(self._st_G0)
+            fixed_b.append(self._st_b)
+            tq.append(self._st_q)
+            ts.append(self._st_s)
+            tf.append(self._st_f)
+        self._tight_q, self._tight_s, self._tight_f = np.vstack(tq), np.concatenate(ts), np.concatenate(tf)
+        fixed_G.append(self._term_G)
+        fixed_G0.append(np.zeros((self._term_G.shape[0], n)))
+        fixed_b.append(self._term_b)
+        self._fixed_G, self._fixed_G0, self._fixed_b = np.vstack(fixed_G), np.vstack(fixed_G0), np.concatenate(fixed_b)
+        H = d.faces
+        self._face_q = np.vstack([H[:, 0] ** 2, 2 * H[:, 0] * H[:, 1], H[:, 1] ** 2])        # (3, r)
+        self._zbar_pair = np.sqrt(np.maximum(2 * self._Zbar_packed @ self._face_q, 0))      # identical robots
+        iu = _tri_index(n)
+        E = np.zeros((len(iu[0]), len(iu[0])))
+        for c, (a_, b_) in enumerate(zip(*iu)):
+            Xe = np.zeros((n, n))
+            Xe[a_, b_] = Xe[b_, a_] = 1.0
+            E[:, c] = _pack(F @ Xe @ F.T)
+        self._next_map, self._next_const = E, _pack(d.BwWBw)
+        self._zero_tri = np.zeros(len(iu[0]))
+        # every face h and time k: the row -h' P_k of theta and -h' P0_k of x_bar_t (a table lookup on-line)
+        self._face_G = -np.einsum("fi,kij->fkj", H, self._pos_G)                 # (r, N + 1, nth)
+        self._face_G0 = -np.einsum("fi,kij->fkj", H, self._pos_G0)               # (r, N + 1, n)
+        self._ks = np.arange(N)
+        self._pos_G_flat = self._pos_G.reshape(-1, nth)
+        self._pos_G0_flat = self._pos_G0.reshape(-1, n)
+        self._sense = {}
+        no = len(d.obstacle_radii)
+        self._obs_sign = np.ones(no)
+        self._obs_dist = d.radius + d.obstacle_radii
+        self._obs_f = np.full(no, d.f_obstacle)
+        self._obs_share = np.ones(no)
+        self._obs_zbar = np.tile(self._zbar_faces, (no, 1))
+        self._base_G = np.vstack([self._fixed_G, self._eq_G])
+        self._base_G0 = np.vstack([self._fixed_G0, self._eq_G0])
+        self._base_b = np.concatenate([self._fixed_b, np.zeros(n)])
+        # the problem with the equality (8.39) only, in closed form: theta = -Hi f + Hi E' S (e + E Hi f);
+        # it is the optimum whenever it satisfies the inequality rows, and a lower bound otherwise
+        Hi = np.linalg.inv(self._H)
+        E = self._eq_G
+        Sk = np.linalg.inv(E @ Hi @ E.T)
+        self._kkt = (Hi, Hi @ E.T @ Sk, E @ Hi)
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        d = self.design
+        N = d.N
+        z0 = d.C @ self._x0
+        self.t = 0
+        self._plan = None                                                   # (theta, x_bar_t, pack X_t)
+        zvar = self._zs.reshape(N + 1, 3)                                   # variances from 0 (III, IV)
+        self._own = Plan(z0.copy(), np.tile(z0, (N + 1, 1)), zvar.copy(), d.radius, -1)
+        self._heard = {}
+        self.counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0}
+
+    def setpoint(self, t: int) -> np.ndarray:
+        sp = self._setpoints
+        k = len(sp) - 1
+        while sp[k][0] > t:
+            k -= 1
+        return sp[k][1]
+
+    # ------------------------------------------------------------------ messages
+    def _broadcast(self, step: int) -> list:
+        from .distributed import Message
+
+        p = self._own
+        vals = (*p.z_tilde.tolist(), *p.positions.ravel().tolist(), *p.variances.ravel().tolist(), p.radius)
+        return [Message(self.index, BROADCAST, step, step, vals)]
+
+    def initial_outbox(self) -> list:
+        return self._broadcast(-1)
+
+    def _read(self, inbox) -> None:
+        N = self.design.N
+        for msg in inbox:
+            if msg.receiver != self.index:
+                raise InputError("inbox", f"robot {self.name!r} got a message addressed to agent {msg.receiver}")
+            if msg.sender == self.index:
+                raise InputError("inbox", f"robot {self.name!r} got its own message")
+            if msg.step != self.t - 1:
+                raise InputError("inbox", f"robot {self.name!r} at step {self.t} got a message of step {msg.step}")
+            v = np.asarray(msg.values, dtype=float)
+            if v.size != 2 + 5 * (N + 1) + 1:
+                raise InputError("inbox", f"robot {self.name!r} got a plan of {v.size} numbers")
+            self._heard[msg.sender] = Plan(v[:2], v[2:2 + 2 * (N + 1)].reshape(N + 1, 2),
+                                           v[2 + 2 * (N + 1):-1].reshape(N + 1, 3), float(v[-1]), msg.step)
+        for j in [j for j, pl in self._heard.items() if self.t - 1 - pl.sent > self.memory]:
+            del self._heard[j]
+
+    def _window(self, plan: Plan) -> tuple[np.ndarray, np.ndarray]:
+        """A plan's positions and variances for t..t+N-1, shifted by its age (the last entry held)."""
+        N = self.design.N
+        shift = self.t - plan.sent                     # 1 for a plan sent last step
+        idx = np.minimum(np.arange(shift, shift + N), N)
+        return plan.positions[idx], plan.variances[idx]
+
+    # ------------------------------------------------------------------ on-line
+    def step(self, x: np.ndarray, inbox) -> tuple[np.ndarray, list]:
+        """Input (8.49) for the measured state, and the broadcast of the new plan."""
+        d = self.design
+        x = np.asarray(x, dtype=float)
+        if x.shape != (d.n,):
+            raise InputError("x", f"robot {self.name!r} measures {d.n} states, got shape {x.shape}")
+        self._read(inbox)
+        G, b0, G0, tight_q, tight_s, tight_f, first_a, first_b = self._rows()
+        goal = self.setpoint(self.t)
+        best = None
+        info = StepInfo()
+        candidates = [("reset", x, self._zero_tri)]
+        if self._plan is not None:
+            theta, xb, Xp = self._plan
+            candidates.append(("predict", self._pred.Ox[1] @ xb + self._pred.Gx[1] @ theta[:self._nv],
+                               self._next_packed(Xp)))
+        for name, x0, Xt in candidates:
+            # the k = 0 coupling rows hold x_bar_t alone: conditions on the initialisation, not QP rows
+            if first_b.size and np.any(first_a @ x0 < first_b - ROW_TOL - 1e-9 * float(np.abs(first_b).max())):
+                continue
+            free, bound = self._equality_optimum(x0, Xt, goal)
+            if best is not None and bound >= best[1]:
+                continue                       # not even its relaxation beats the candidate already found
+            b = b0 - G0 @ x0
+            nt = tight_q.shape[0]
+            if nt:
+                b[:nt] -= np.sqrt(np.maximum(tight_q @ Xt + tight_s, 0.0)) * tight_f
+            if np.max(G @ free - b) <= 0:
+                sol = (free, bound)            # the relaxation's optimum is admissible: it is the optimum
+            else:
+                sol = self._solve(G, b, x0, Xt, goal)
+            if sol is not None and (best is None or sol[1] < best[1]):
+                best = (name, sol[1], sol[0], x0, Xt)
+        if best is None:
+            if self._plan is None:
+                raise InfeasibleStart(f"robot {self.name!r}: (8.48) has no solution at the initial state")
+            theta, xb, Xp = self._plan
+            v = theta[:self._nv]
+            z = theta[self._nv:]
+            vN = -d.K @ (d.Mx @ z) + d.Mu @ z           # u_bar_{t+N} = K (x_bar - x~) + u~ at x_bar_{t+N} = x~
+            theta = np.concatenate([v[d.m:], vN, z])
+            x0 = self._pred.Ox[1] @ xb + self._pred.Gx[1] @ v
+            best = ("predict", float("nan"), theta, x0, self._next_packed(Xp))
+            info.fallback = info.infeasible = True
+        name, cost, theta, x0, Xt = best
+        info.strategy, info.cost = name, cost
+        self.info = info
+        self.counts[name] += 1
+        self.counts["fallback"] += info.fallback
+        self.counts["infeasible"] += info.infeasible
+        self._plan = (theta, x0, Xt)
+        positions = (self._pos_G_flat @ theta + self._pos_G0_flat @ x0).reshape(d.N + 1, 2)
+        variances = (self._zq @ Xt + self._zs).reshape(d.N + 1, 3)
+        self._own = Plan(theta[self._nv:].copy(), positions, variances, d.radius, self.t)
+        out = self._broadcast(self.t)
+        self.t += 1
+        return d.K @ x + theta[:d.m], out                                    # (8.49): u_bar + K (x - x_bar)
+
+    def _next_packed(self, packed) -> np.ndarray:
+        """pack(F X F' + B_w W B_w') (8.13), as one affine map of pack(X)."""
+        return self._next_map @ packed + self._next_const
+
+    def _rows(self):
+        """This step's rows G theta <= b0 - G0 x_bar_t (the first ``tight`` rows also lose a variance term), and
+        the k = 0 coupling conditions a' x_bar_t >= b; the same for both initialisations.
+
+        Obstacles (8.30)-(8.32), (8.42)-(8.44) and neighbours (8.35)-(8.38), (8.45)-(8.47) are one batch of
+        'others': a centre trajectory, a variance, a radius sum, f(p), a share (1 for an obstacle, 1/2 for a pair)
+        and an orientation (the lower index's y_i - y_j orients a pair's faces).
+        """
+        d = self.design
+        N = d.N
+        H = d.faces
+        own_pos, own_var = self._window(self._own)
+        zt = self._own.z_tilde
+        no = len(d.obstacle_radii)
+        nb = len(self._heard)
+        if no + nb == 0:
+            return (self._base_G, self._base_b, self._base_G0, self._tight_q, self._tight_s, self._tight_f,
+                    np.zeros((0, d.n)), np.zeros(0))
+        centres = np.empty((no + nb, N, 2))
+        var = np.empty((no + nb, N, 3))
+        tilde = np.empty((no + nb, 2))
+        centres[:no] = d.obstacles[:, None, :]
+        var[:no] = own_var
+        tilde[:no] = d.obstacles
+        sign, dist, f, share, zbar = self._obs_sign, self._obs_dist, self._obs_f, self._obs_share, self._obs_zbar
+        if nb:
+            sgn = []
+            radii = []
+            for k, (j, plan) in enumerate(self._heard.items()):
+                pos_j, var_j = self._window(plan)
+                centres[no + k] = pos_j
+                var[no + k] = own_var + var_j
+                tilde[no + k] = plan.z_tilde
+                sgn.append(1.0 if self.index < j else -1.0)
+                radii.append(d.radius + plan.radius)
+            sign = np.concatenate([sign, sgn])
+            dist = np.concatenate([dist, radii])
+            f = np.concatenate([f, np.full(nb, d.f_pair)])
+            share = np.concatenate([share, np.full(nb, 0.5)])
+            zbar = np.vstack([zbar, np.tile(self._zbar_pair, (nb, 1))])
+        s3 = sign[:, None, None]
+        delta = s3 * ((own_pos[None] - centres) @ H.T) - dist[:, None, None] \
+            - np.sqrt(np.maximum(var @ self._face_q, 0)) * f[:, None, None]                  # (8.30), (8.36)
+        best = np.argmax(delta, axis=2)                                                      # (8.31), (8.37)
+        dbest = np.take_along_axis(delta, best[:, :, None], axis=2)[:, :, 0]
+        # a' (z_k - z_{k|t-1}) >= -share delta with a = sign h: rows -a' z_k <= -(a' z_{k|t-1} - share delta)
+        bvals = sign[:, None] * np.einsum("okj,kj->ok", H[best], own_pos) - share[:, None] * dbest + ROW_MARGIN
+        Gk = s3 * self._face_G[best, self._ks[None, :]]                                      # (o, N, nth)
+        G0k = s3 * self._face_G0[best, self._ks[None, :]]
+        first_a = -G0k[:, 0]                                                                 # k = 0: on x_bar_t
+        first_b = bvals[:, 0] - ROW_MARGIN            # x_bar_t is not a decision: no margin to ask of it
+        # the rows on z~ with the steady-state variance (8.42)-(8.47)
+        dt = sign[:, None] * ((zt - tilde) @ H.T) - dist[:, None] - zbar * f[:, None]
+        lt = np.argmax(dt, axis=1)
+        az = sign[:, None] * H[lt]
+        bz = az @ zt - share * dt[np.arange(no + nb), lt] + ROW_MARGIN
+        Gz = np.zeros((no + nb, self._nth))
+        Gz[:, self._nv:] = -az
+        G = np.vstack([self._fixed_G, Gk[:, 1:].reshape(-1, self._nth), Gz, self._eq_G])
+        G0 = np.vstack([self._fixed_G0, G0k[:, 1:].reshape(-1, d.n), np.zeros((no + nb, d.n)), self._eq_G0])
+        b0 = np.concatenate([self._fixed_b, -bvals[:, 1:].ravel(), -bz, np.zeros(d.n)])
+        return G, b0, G0, self._tight_q, self._tight_s, self._tight_f, first_a, first_b
+
+    def _equality_optimum(self, x0, Xt, goal):
+        """The minimiser of (8.48) with the terminal equality (8.39) only, and its value (J_m + J_v)."""
+        Hi, HiEtS, EHi = self._kkt
+        f = self._Fx @ x0 + self._Fg @ goal
+        e = -self._eq_G0 @ x0
+        Hf = Hi @ f
+        theta = -Hf + HiEtS @ (e + EHi @ f)
+        val = 0.5 * theta @ self._H @ theta + f @ theta + x0 @ self._Yx @ x0 + goal @ self.design.T @ goal
+        return theta, float(val + self._lam @ Xt + self._c0)
+
+    def _solve(self, G, b, x0, Xt, goal):
+        """The QP (8.48) for one initialisation: (theta, J_m + J_v) or None when it has no solution.
+
+        ``G`` ends with the n rows of the terminal equality (8.39); their right-hand side in ``b`` is exact."""
+        d = self.design
+        neq = d.n
+        sense = self._sense.get(b.size)
+        if sense is None:
+            sense = np.zeros(b.size, dtype=np.int32)
+            sense[-neq:] = EQUALITY
+            self._sense[b.size] = sense
+        lower = np.full(b.size, -1e30)
+        lower[-neq:] = b[-neq:]
+        f = self._Fx @ x0 + self._Fg @ goal
+        sol, fval, flag, _ = daqp.solve(self._H, f, G, b, lower, sense)
+        if flag not in (1, 2):
+            return None
+        theta = np.asarray(sol)
+        res = G @ theta - b
+        scale = 1e-6 * max(1.0, float(np.abs(b).max()))
+        if res.max() > scale or np.abs(res[-neq:]).max() > scale:
+            return None
+        jm = float(fval + x0 @ self._Yx @ x0 + goal @ d.T @ goal)
+        return theta, jm + float(self._lam @ Xt + self._c0)
+
+    def plan(self) -> Plan:
+        """The last broadcast plan (for plots: the predicted positions of Fig. 8.2)."""
+        return self._own
+

@@ -1,0 +1,213 @@
+"""Off-line design of stochastic distributed predictive control for tracking (thesis Chapter 8, fixed gains (8.48)).
+
+Subsystems are dynamically independent (8.1); what couples them are chance constraints: here the robots'
+probabilistic obstacle and collision avoidance of §8.3. Per agent the design fixes, once:
+
+* the gain K_bar (LQ of Q_i, R_i) and P_i of (8.12);
+* the steady-state variance X_bar of (8.14) with W_bar = scale * W, and Z_bar = C X_bar C' for (8.42), (8.45);
+* M_i of (8.9) (the rank condition on S_i checked);
+* f(p) for the input, state, obstacle and pair rows (Gaussian quantile or Cantelli, §2.2.3);
+* the outer polytope of a circle with r faces (8.26): r unit normals h_k.
+
+Everything the agent needs on-line from its neighbours travels in messages (see
+:mod:`stochmpc.control.stochastic_tracking`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+
+from .._checks import InputError, as_int, as_scalar, check_covariance, check_probability, weight_matrix
+from ..chance.ffunc import f_cantelli, f_gaussian
+from .io import PersistentDesign
+
+
+def circle_faces(r: int) -> np.ndarray:
+    """The unit normals h_k of the outer r-gon of a circle (8.26); the polygon's inradius is the circle's radius.
+
+    The normals sit half a sector off the axes and diagonals (angles (2k + 1) pi / r), so a robot heading straight
+    at an obstacle along an axis or a diagonal meets an edge between two faces, and the face of largest margin
+    (8.31) tilts its row: it slides around instead of stopping on a face that faces its goal.
+    """
+    r = as_int("robots.faces", r, minimum=3, maximum=4096)
+    ang = (2 * np.arange(r) + 1) * np.pi / r
+    return np.column_stack([np.cos(ang), np.sin(ang)])
+
+
+def _f(tightening: str, p: float, where: str) -> float:
+    p = check_probability(where, p)
+    return float(f_gaussian(p) if tightening == "gaussian" else f_cantelli(p))
+
+
+@dataclass(frozen=True, eq=False)
+class SDPCAgentDesign(PersistentDesign):
+    """Agent i's part of the Chapter 8 design (fixed gain K_bar, (8.48))."""
+
+    FORMAT = "stochmpc.dpsmpc-tracking-agent/1"
+    SCALAR_FIELDS = ("index", "name", "N", "tightening", "f_pair", "lam", "radius", "f_obstacle")
+    ROW_FIELDS = {"input_rows": "m", "state_rows": "n"}
+
+    index: int
+    name: str
+    N: int
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    BwWBw: np.ndarray            # B_w W B_w' (8.13)
+    K: np.ndarray                # K_bar
+    Q: np.ndarray
+    R: np.ndarray
+    T: np.ndarray                # (8.11a)
+    P: np.ndarray                # (8.12)
+    Xbar: np.ndarray             # (8.14)
+    Mx: np.ndarray               # (8.9): x~ = Mx z~, u~ = Mu z~
+    Mu: np.ndarray
+    input_rows: np.ndarray       # c_s (8.3b)
+    input_bounds: np.ndarray
+    f_input: np.ndarray
+    state_rows: np.ndarray       # b_r (8.3a)
+    state_bounds: np.ndarray
+    f_state: np.ndarray
+    lam: float                   # lambda of (8.18), (8.40)
+    tightening: str
+    faces: np.ndarray            # h_k of (8.26), r x 2
+    radius: float                # R_i
+    obstacles: np.ndarray        # centres z_h^o, n_o x 2
+    obstacle_radii: np.ndarray   # R_h^o
+    f_obstacle: float            # f(p^o) (8.29)
+    f_pair: float                # f(p_ij) (8.35)
+
+    @classmethod
+    def _fix_shapes(cls, kw: dict) -> None:
+        super()._fix_shapes(kw)
+        kw["obstacles"] = kw["obstacles"].reshape(-1, 2)
+        kw["faces"] = kw["faces"].reshape(-1, 2)
+
+
+@dataclass(frozen=True, eq=False)
+class SDPCDesign:
+    """One :class:`SDPCAgentDesign` per robot (the fleet's design, built once)."""
+
+    agents: tuple
+    trace_Xbar: float
+
+    def to_dict(self) -> dict:
+        return {"format": "stochmpc.dpsmpc-tracking/1", "agents": [a.to_dict() for a in self.agents],
+                "trace_Xbar": self.trace_Xbar}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SDPCDesign:
+        if d.get("format") != "stochmpc.dpsmpc-tracking/1":
+            raise InputError("design", "not a stochmpc.dpsmpc-tracking/1 document")
+        return cls(tuple(SDPCAgentDesign.from_dict(a) for a in d["agents"]), d["trace_Xbar"])
+
+    def save(self, path) -> None:
+        import json
+        from pathlib import Path
+
+        Path(path).write_text(json.dumps(self.to_dict()))
+
+    @classmethod
+    def load(cls, path) -> SDPCDesign:
+        import json
+        from pathlib import Path
+
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+def tracking_matrix(A, B, C, where: str = "agents") -> tuple[np.ndarray, np.ndarray]:
+    """M_i of (8.9): (x~, u~) = S_i^-1 [0; I] z~, with rank S_i = n + m checked (S_i square: p = m)."""
+    n, m = B.shape
+    p = C.shape[0]
+    S = np.block([[np.eye(n) - A, -B], [C, np.zeros((p, m))]])
+    if p != m or np.linalg.matrix_rank(S) < n + m:
+        raise InputError(where, f"rank [[I - A, -B], [C, 0]] must be n + m = {n + m} with as many outputs as "
+                         "inputs (8.9); the outputs cannot be held at an arbitrary constant")
+    M = np.linalg.solve(S, np.vstack([np.zeros((n, p)), np.eye(p)]))
+    return M[:n], M[n:]
+
+
+def design_dpsmpc_tracking(robots, *, N: int = 10, Q=1.0, R=1.0, T=100.0, tightening: str = "gaussian",
+                           lam: float = 0.99, faces: int = 16, p_pair: float = 0.3, p_obstacle: float = 0.2,
+                           obstacles=(), terminal_noise_scale: float = 1.0) -> SDPCDesign:
+    """The fixed-gain design of §8.2-8.3 for a list of robots.
+
+    Parameters
+    ----------
+    robots : sequence of dict
+        Each with ``name``, ``A``, ``B``, ``C``, ``W`` (covariance of w, B_w = I), ``radius``, and the chance
+        constraints ``input_rows``/``input_bounds``/``p_input`` (8.3b) and ``state_rows``/``state_bounds``/
+        ``p_state`` (8.3a) (either may be empty).
+    N : int
+        Horizon.
+    Q, R, T : float or matrix
+        Weights of (8.10)-(8.11); K_bar is the LQ gain of (Q, R).
+    lam : float
+        lambda of (8.18)/(8.40), in (0, 1).
+    faces : int
+        r >= 3 faces of the outer polygon (8.26).
+    p_pair, p_obstacle : float
+        Allowed collision probabilities p_ij of (8.33) and p^o of (8.27).
+    obstacles : sequence of (centre, radius)
+    terminal_noise_scale : float
+        W_bar = scale * W in (8.14) (>= 1).
+    """
+    N = as_int("controller.horizon", N, minimum=1, maximum=10_000)
+    if tightening not in ("gaussian", "cantelli"):
+        raise InputError("controller.tightening", f"must be 'gaussian' or 'cantelli', got {tightening!r}")
+    lam = as_scalar("controller.lam", lam, positive=True)
+    if lam >= 1:
+        raise InputError("controller.lam", "lambda of (8.18) must lie in (0, 1)")
+    scale = as_scalar("controller.terminal_noise_scale", terminal_noise_scale)
+    if scale < 1:
+        raise InputError("controller.terminal_noise_scale", "must be >= 1 (W_bar >= W)")
+    H = circle_faces(faces)
+    f_pair = _f(tightening, p_pair, "robots.p_pair")
+    f_obs = _f(tightening, p_obstacle, "robots.obstacles.p")
+    centres = np.array([np.asarray(c, dtype=float).reshape(2) for c, _ in obstacles]).reshape(-1, 2)
+    radii = np.array([float(r) for _, r in obstacles])
+    agents = []
+    for i, rb in enumerate(robots):
+        A, B, C = (np.asarray(rb[k], dtype=float) for k in ("A", "B", "C"))
+        n, m = B.shape
+        W = check_covariance(f"robots.fleet[{i}].W", rb["W"], n)
+        Qi = weight_matrix("controller.Q", Q, n, definite=True)
+        Ri = weight_matrix("controller.R", R, m, definite=True)
+        Ti = weight_matrix("controller.T", T, C.shape[0], definite=True)
+        Pr = sla.solve_discrete_are(A, B, Qi, Ri)
+        K = -np.linalg.solve(Ri + B.T @ Pr @ B, B.T @ Pr @ A)
+        F = A + B @ K
+        P = sla.solve_discrete_lyapunov(F.T, Qi + K.T @ Ri @ K)                  # (8.12)
+        Xbar = sla.solve_discrete_lyapunov(F, scale * W)                          # (8.14)
+        Mx, Mu = tracking_matrix(A, B, C, f"robots.fleet[{i}]")
+        fi = [_f(tightening, p, f"robots.fleet[{i}].p_input") for p in rb.get("p_input", [])]
+        fs = [_f(tightening, p, f"robots.fleet[{i}].p_state") for p in rb.get("p_state", [])]
+        radius = as_scalar(f"robots.fleet[{i}].radius", rb["radius"], nonnegative=True)
+        agents.append(SDPCAgentDesign(
+            index=i, name=rb["name"], N=N, A=A, B=B, C=C, BwWBw=W, K=K, Q=Qi, R=Ri, T=Ti, P=0.5 * (P + P.T),
+            Xbar=0.5 * (Xbar + Xbar.T), Mx=Mx, Mu=Mu,
+            input_rows=np.asarray(rb.get("input_rows", np.zeros((0, m))), dtype=float).reshape(-1, m),
+            input_bounds=np.asarray(rb.get("input_bounds", []), dtype=float), f_input=np.array(fi),
+            state_rows=np.asarray(rb.get("state_rows", np.zeros((0, n))), dtype=float).reshape(-1, n),
+            state_bounds=np.asarray(rb.get("state_bounds", []), dtype=float), f_state=np.array(fs),
+            lam=lam, tightening=tightening, faces=H, radius=radius, obstacles=centres, obstacle_radii=radii,
+            f_obstacle=f_obs, f_pair=f_pair))
+    _check_terminal_room(agents)
+    return SDPCDesign(tuple(agents), float(sum(np.trace(a.Xbar) for a in agents)))
+
+
+def _check_terminal_room(agents) -> None:
+    """(8.16): the steady-state input tightening must leave room; else no z~ satisfies (8.18)."""
+    for a in agents:
+        if not len(a.input_rows):
+            continue
+        U = a.K @ a.Xbar @ a.K.T
+        tight = a.input_bounds - np.sqrt(np.einsum("ij,jk,ik->i", a.input_rows, U, a.input_rows)) * a.f_input
+        if np.any(tight <= 0):
+            r = int(np.argmin(tight))
+            raise InputError(f"robots.fleet[{a.index}].p_input", f"robot {a.name!r}: the steady-state tightening of "
+                             f"input row {r} (8.16) exceeds its bound {a.input_bounds[r]:g} (margin {tight[r]:.3g}); "
+                             "raise p_input, lower W or choose a longer sample time")
