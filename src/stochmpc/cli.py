@@ -115,7 +115,7 @@ def _run_like(args, methods: list[str]) -> None:
     for m in methods:
         get_method(m, "--methods" if args.command == "compare" else "--method")
     case = resolve_case(args.case)
-    if args.animate and (case.tracking is None or case.tracking.plant != "unicycle"):
+    if args.animate and (case.tracking is None or (case.tracking.plant != "unicycle" and case.tracking.fleet is None)):
         raise InputError("--animate", f"case {case.name!r} has no robots to animate (fleet cases of Chapters 7-8)")
     actors, cluster = None, None
     if args.agents_on_dask:

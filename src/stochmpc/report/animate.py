@@ -19,14 +19,17 @@ def animate_robots(record, scenario, path, fps: int = 10) -> Path:
     ex = getattr(record, "extras", None) or {}
     if ex.get("fine") is None:
         raise InputError("--animate", "the run kept no robot trajectory (only robot cases can be animated)")
-    net = scenario.network
-    fine, plans, yref = ex["fine"], ex["plans"], ex["y_ref"]
-    sub = scenario.substeps
-    M = net.M
+    fine, plans = ex["fine"], ex["plans"]
+    yref = ex.get("y_ref")
+    fleet = hasattr(scenario, "radii")                     # a Chapter 8 FleetScenario
+    M = len(scenario.radii) if fleet else scenario.network.M
+    radius = (lambda i: float(scenario.radii[i])) if fleet else scenario.network.radius
+    sub = max(1, len(fine) // len(plans)) if plans is not None else scenario.substeps
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
-    area = getattr(scenario, "area", None) or (130.0, 80.0)
-    ax.set_xlim(0, area[0])
-    ax.set_ylim(0, area[1])
+    area = getattr(scenario, "area", None)
+    if area is not None:
+        ax.set_xlim(0, area[0])
+        ax.set_ylim(0, area[1])
     ax.set_aspect("equal")
     ax.set_xlabel("x (cm)")
     ax.set_ylabel("y (cm)")
@@ -34,7 +37,14 @@ def animate_robots(record, scenario, path, fps: int = 10) -> Path:
     goals = [sched[-1][1] for sched in scenario.nearest]
     for i in range(M):
         ax.plot(*goals[i], marker="*", ms=12, color=colors[i % len(colors)], ls="none")
-    discs = [ax.add_patch(Circle(fine[0, i], net.radius(i), fc=colors[i % len(colors)], alpha=0.5)) for i in range(M)]
+    for c, r in zip(getattr(scenario, "obstacles", []), getattr(scenario, "obstacle_radii", [])):
+        ax.add_patch(Circle(c, r, fc="tab:red", alpha=0.3))
+    if area is None:
+        lo, hi = fine.reshape(-1, 2).min(axis=0) - 5, fine.reshape(-1, 2).max(axis=0) + 5
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+    discs = [ax.add_patch(Circle(fine[0, i], max(radius(i), 0.3), fc=colors[i % len(colors)], alpha=0.5))
+             for i in range(M)]
     trails = [ax.plot([], [], color=colors[i % len(colors)], lw=1)[0] for i in range(M)]
     plan_lines = [ax.plot([], [], ls="--", marker=".", color=colors[i % len(colors)], lw=0.8)[0] for i in range(M)]
     refs = [ax.plot([], [], marker="x", color=colors[i % len(colors)], ls="none")[0] for i in range(M)]
@@ -45,8 +55,11 @@ def animate_robots(record, scenario, path, fps: int = 10) -> Path:
         for i in range(M):
             discs[i].center = tuple(fine[end, i])
             trails[i].set_data(fine[:end + 1, i, 0], fine[:end + 1, i, 1])
-            plan_lines[i].set_data(plans[k][:, 2 * i], plans[k][:, 2 * i + 1])
-            refs[i].set_data([yref[k, 2 * i]], [yref[k, 2 * i + 1]])
+            if fleet:
+                plan_lines[i].set_data(plans[k][i][:, 0], plans[k][i][:, 1])
+            else:
+                plan_lines[i].set_data(plans[k][:, 2 * i], plans[k][:, 2 * i + 1])
+                refs[i].set_data([yref[k, 2 * i]], [yref[k, 2 * i + 1]])
         title.set_text(f"t = {k * scenario.tau:.1f} s")
         return discs + trails + plan_lines + refs + [title]
 

@@ -11,6 +11,9 @@ import numpy as np  # noqa: E402
 
 def plot_runs(case_run, path, max_runs: int = 100) -> None:
     """State (or first two states in the plane), inputs, and violation rate per step."""
+    if case_run.case.tracking is not None and hasattr(case_run.result.scenario, "radii"):
+        return plot_fleet(case_run.result.records[:max_runs], case_run.result.scenario, path,
+                          f"{case_run.case.name} / {case_run.method}")
     if case_run.case.tracking is not None:
         rec = case_run.result.records[0]
         if case_run.case.tracking.plant == "unicycle":
@@ -132,6 +135,42 @@ def plot_robots(rec, scenario, path, title: str = "", snapshots: int = 4) -> Non
     ax.legend(fontsize=8, loc="best")
     ax.set_title(title + " (hollow: start, filled: goal, dashed: robot discs at "
                  f"{snapshots} instants)")
+    _save(fig, path)
+
+
+def plot_fleet(records, scenario, path, title: str = "", plans_of: int | None = None) -> None:
+    """Fleet runs in the plane: every kept run's paths (thin), obstacles, starts, goals; with ``plans_of`` the
+    predicted plans of that run at a few instants (Fig. 8.2)."""
+    from matplotlib.patches import Circle
+
+    fig, ax = plt.subplots(figsize=(8, 5.5))
+    M = len(scenario.names)
+    for c, r in zip(scenario.obstacles, scenario.obstacle_radii):
+        ax.add_patch(Circle(c, r, fc="tab:red", alpha=0.3, ec="tab:red"))
+    for rec in records:
+        y = rec.extras["y"]
+        for i in range(M):
+            ax.plot(y[:, 2 * i], y[:, 2 * i + 1], color=f"C{i % 10}", lw=0.6, alpha=0.35)
+    y0 = records[0].extras["y"]
+    for i in range(M):
+        ax.plot(y0[0, 2 * i], y0[0, 2 * i + 1], "s", mfc="white", mec=f"C{i % 10}", ms=7)
+        g = scenario.setpoints[i][-1][1]
+        ax.plot(g[0], g[1], "^", color=f"C{i % 10}", ms=8)
+    if plans_of is not None:
+        rec = records[plans_of]
+        plans = rec.extras.get("plans")
+        if plans is not None:
+            for k in np.linspace(0, len(plans) - 1, 6).astype(int)[1:-1]:
+                for i in range(M):
+                    ax.plot(plans[k][i][:, 0], plans[k][i][:, 1], "r--", lw=0.8)
+                    ax.add_patch(Circle(rec.extras["y"][k, 2 * i:2 * i + 2], max(float(scenario.radii[i]), 0.3),
+                                        fc="0.6", alpha=0.6))
+    if scenario.area is not None:
+        ax.set_xlim(0, scenario.area[0])
+        ax.set_ylim(0, scenario.area[1])
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.3)
+    ax.set_title(title)
     _save(fig, path)
 
 
