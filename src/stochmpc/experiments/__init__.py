@@ -7,12 +7,12 @@ import time
 from pathlib import Path
 
 from .._checks import InputError
-from . import building, chapter2, chapter3, chapter4, chapter5, chapter6, chapter7, performance
+from . import building, chapter2, chapter3, chapter4, chapter5, chapter6, chapter7, chapter8, performance
 from .base import Context
 from .report import write_results
 
 EXPERIMENTS = {**chapter2.EXPERIMENTS, **chapter3.EXPERIMENTS, **chapter4.EXPERIMENTS, **building.EXPERIMENTS,
-               **chapter5.EXPERIMENTS, **chapter6.EXPERIMENTS, **chapter7.EXPERIMENTS,
+               **chapter5.EXPERIMENTS, **chapter6.EXPERIMENTS, **chapter7.EXPERIMENTS, **chapter8.EXPERIMENTS,
                **performance.EXPERIMENTS}
 
 

@@ -1,0 +1,225 @@
+"""Chapter 8 experiments: probabilistic obstacle avoidance (§8.4.1, Fig. 8.1), collision avoidance between two
+robots (§8.4.2, Figs. 8.2-8.3), the parking task (§8.5, Fig. 8.7), and fleets beyond the thesis (circle swaps,
+message loss)."""
+
+from __future__ import annotations
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from ..cases import builtin_table, case_from_dict
+from ..cases.runner import run_case
+from ..report.animate import animate_robots
+from ..report.plots import plot_fleet
+from .base import Context, experiment, row, save_figure
+
+NOTES = (
+    "Choices. The sample time, the horizon and the faces are not printed: tau = 0.5 s (robot-obstacle), 1 s "
+    "(robots-swap, parking, fleets), N = 10, r = 16 faces set half a sector off the axes (a robot heading straight "
+    "at an obstacle along an axis or a diagonal then meets an edge, and the face of largest margin (8.31) tilts "
+    "its row instead of stopping it), lambda = 0.99, K_bar and P by LQ of (Q, R) as printed. The plant is the "
+    "linear model (8.1) with w ~ N(0, W) unless the row says 'unicycle': then (7.49) behind the linearising loop of "
+    "Chapter 7, w added to (x, x', y, y') at every sample, collisions checked at every integration step. "
+    "Collision frequency = fraction of runs with at least one collision (as the thesis counts), with its "
+    "Clopper-Pearson interval; 'per step' = the largest over t of the fraction of runs in collision at t, which is "
+    "what the chance constraints (8.29), (8.35) bound.")
+
+
+def _run(ctx: Context, name: str, runs, plant: str | None = None, tau: float | None = None, keep: int = 0,
+         **robots):
+    key = (name, runs, plant, tau, keep, tuple(sorted(robots.items())))
+    if key not in ctx.cache:
+        t = builtin_table(name)
+        if plant is not None:
+            t["robots"]["plant"] = plant
+        if tau is not None:
+            t["robots"]["tau"] = tau
+            t["simulation"]["steps"] = int(round(t["simulation"]["steps"] * t_tau(name) / tau))
+        t["robots"].update(robots)
+        case = case_from_dict(t, name)
+        ctx.cache[key] = run_case(case, "dpsmpc-tracking", runs=runs, workers=ctx.workers, executor=ctx.executor,
+                                  progress=ctx.progress, keep_trajectories=keep)
+    return ctx.cache[key]
+
+
+def t_tau(name: str) -> float:
+    return float(builtin_table(name)["robots"]["tau"])
+
+
+def _per_step(run, kinds=("collision", "obstacle")) -> tuple[float, list]:
+    """The largest per-step violation rate over the collision rows, with its interval."""
+    from ..sim.stats import clopper_pearson
+
+    best, ci = 0.0, [0.0, 0.0]
+    for r in run.document["constraints"]:
+        if r["kind"] in kinds:
+            rates = np.array(r["violation_rate_by_step"])
+            k = int(np.argmax(rates))
+            if rates[k] >= best:
+                best = float(rates[k])
+                ci = list(clopper_pearson(int(round(rates[k] * run.result.runs)), run.result.runs))
+    return best, ci
+
+
+def exp_fig_8_1(ctx: Context) -> dict:
+    runs = ctx.runs(100, 40)
+    run = _run(ctx, "robot-obstacle", runs, keep=runs)
+    plot_fleet(run.result.records, run.result.scenario, ctx.out / "fig-8.1.png",
+               f"Fig. 8.1: probabilistic obstacle avoidance, {runs} runs (p^o = 0.2)")
+    c = run.document["collisions"][0]
+    rows = [row("collision frequency (runs with a collision)", c["collision_rate"], 0.17, method="dpsmpc-tracking",
+                ci=c["collision_rate_ci95"], runs=runs, tau=0.5)]
+    ps, pci = _per_step(run)
+    rows.append(row("largest per-step collision rate (what (8.29) bounds by p^o = 0.2)", ps, None,
+                    method="dpsmpc-tracking", ci=pci, runs=runs, tau=0.5))
+    inp = run.document["constraints"][0]
+    rows.append(row("input row |u|_inf <= 1, violation rate (p^u = 0.1)", inp["violation_rate"], None,
+                    method="dpsmpc-tracking", ci=inp["violation_ci95"]))
+    for tau in (0.25, 1.0):
+        r = _run(ctx, "robot-obstacle", ctx.runs(100, 30), tau=tau)
+        cc = r.document["collisions"][0]
+        rows.append(row("collision frequency (runs with a collision)", cc["collision_rate"], 0.17,
+                        method="dpsmpc-tracking", ci=cc["collision_rate_ci95"], tau=tau))
+        ps, pci = _per_step(r)
+        rows.append(row("largest per-step collision rate", ps, None, method="dpsmpc-tracking", ci=pci, tau=tau))
+    u = _run(ctx, "robot-obstacle", ctx.runs(100, 30), plant="unicycle")
+    cu = u.document["collisions"][0]
+    rows.append(row("collision frequency on the unicycle (7.49)", cu["collision_rate"], 0.17, method="dpsmpc-tracking",
+                    ci=cu["collision_rate_ci95"], tau=0.5, plant="unicycle"))
+    return experiment("fig-8.1", "Probabilistic obstacle avoidance of one robot (§8.4.1)", rows, ["fig-8.1.png"],
+                      "Finding: the chance constraint (8.29) bounds the collision probability at each step; the "
+                      "thesis compares p^o with the fraction of runs that collide at least once. Near the obstacle "
+                      "the robot spends one to a few steps on the tightened boundary, so the per-run frequency grows "
+                      "with the number of such steps: with tau = 1, 0.5, 0.25 s it is below, near or above p^o while "
+                      "the per-step rate stays at or below p^o. The thesis does not print its tau; its 0.17 fits a "
+                      "tau between our 0.5 and 1 s. " + NOTES)
+
+
+def exp_fig_8_3(ctx: Context) -> dict:
+    runs = ctx.runs(250, 60)
+    run = _run(ctx, "robots-swap", runs, keep=runs)
+    sc = run.result.scenario
+    plot_fleet(run.result.records[:1], sc, ctx.out / "fig-8.2.png",
+               "Fig. 8.2: one run, predicted plans (red dashed) and the robots (grey) at four instants", plans_of=0)
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    for rec in run.result.records:
+        y = rec.extras["y"]
+        ax.plot(np.arange(len(y)) * sc.tau, np.linalg.norm(y[:, :2] - y[:, 2:4], axis=1), color="tab:blue", lw=0.4,
+                alpha=0.3)
+    ax.axhline(3.0, color="r", ls=":", label="minimum distance 3 (r1 + r2)")
+    ax.set_ylim(0, 20)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("distance between the robots")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    ax.set_title(f"Fig. 8.3: relative distance, {runs} runs (p_12 = 0.3)")
+    save_figure(fig, ctx.out / "fig-8.3.png")
+    c = run.document["collisions"][0]
+    rows = [row("collision frequency (runs with a collision)", c["collision_rate"], 0.29, method="dpsmpc-tracking",
+                ci=c["collision_rate_ci95"], runs=runs)]
+    ps, pci = _per_step(run)
+    rows.append(row("largest per-step collision rate (what (8.35) bounds by p_12 = 0.3)", ps, None,
+                    method="dpsmpc-tracking", ci=pci, runs=runs))
+    rows.append(row("fallback steps", run.document["fallback_steps"], None, method="dpsmpc-tracking"))
+    rows.append(row("numbers sent per step", run.document["message_floats_per_step"], None, method="dpsmpc-tracking"))
+    u = _run(ctx, "robots-swap", ctx.runs(250, 40), plant="unicycle")
+    cu = u.document["collisions"][0]
+    rows.append(row("collision frequency on the unicycle (7.49)", cu["collision_rate"], 0.29, method="dpsmpc-tracking",
+                    ci=cu["collision_rate_ci95"], plant="unicycle"))
+    return experiment("fig-8.3", "Probabilistic collision avoidance of two robots (§8.4.2)", rows,
+                      ["fig-8.2.png", "fig-8.3.png"],
+                      "Our collision frequency is well below the thesis' 0.29 (and below p_12). The robots meet head "
+                      "on with y differing by 1; the tightened rows (8.38) already separate their plans by the "
+                      "f(0.3) sqrt(h' (Z_1 + Z_2) h) margin several steps ahead, and the fixed LQ gain keeps the "
+                      "realised distance close to the planned one, so few steps sit on the boundary. The thesis' "
+                      "higher frequency points to a shorter tau or a smaller margin (neither is printed). " + NOTES)
+
+
+def exp_fig_8_7(ctx: Context) -> dict:
+    runs = ctx.runs(50, 10)
+    run = _run(ctx, "robots-parking", runs, keep=runs)
+    sc = run.result.scenario
+    plot_fleet(run.result.records, sc, ctx.out / "fig-8.7.png",
+               f"Fig. 8.7: three robots to their parking spots past two virtual obstacles, {runs} runs")
+    animate_robots(run.result.records[0], sc, ctx.out / "robots-parking.gif")
+    doc = run.document
+    rows = [row(f"collision frequency {c['between'][0]}-{c['between'][1]} (unicycle, every integration step)",
+                c["collision_rate"], None, method="dpsmpc-tracking", ci=c["collision_rate_ci95"], p=c["p"])
+            for c in doc["collisions"]]
+    rows.append(row("runs in which every robot parks (within 1.5 cm)", doc["all_goals_reached"], None,
+                    method="dpsmpc-tracking"))
+    lin = _run(ctx, "robots-parking", runs, plant="linear")
+    worst = max(lin.document["collisions"], key=lambda c: c["collision_rate"])
+    rows.append(row("largest collision frequency on the linear model (samples)", worst["collision_rate"], None,
+                    method="dpsmpc-tracking", ci=worst["collision_rate_ci95"], plant="linear"))
+    return experiment("fig-8.7", "Parking three robots past virtual obstacles (§8.5)", rows,
+                      ["fig-8.7.png", "robots-parking.gif"],
+                      "W is the matrix identified in §8.5. The chance rows hold at samples; between samples a robot "
+                      "rounding an obstacle cuts the chord and leaves it along its parabola, which the design "
+                      "covers by a 0.8 cm margin on every radius (derived in the case file). Two robots closing "
+                      "head-on at twice the speed cut a chord four times deeper; those grazes, where they happen, "
+                      "are between samples. " + NOTES)
+
+
+def _fleet_runs(ctx: Context, n: int, runs: int, **robots):
+    return _run(ctx, f"fleet-swap-{n}", runs, **robots)
+
+
+def exp_fleets(ctx: Context) -> dict:
+    rows, sizes, net_ms = [], [], []
+    for n, full, quick in ((8, 20, 4), (16, 10, 2), (32, 5, 1)):
+        run = _fleet_runs(ctx, n, ctx.runs(full, quick))
+        doc = run.document
+        worst = max(doc["collisions"], key=lambda c: c["collision_rate"])
+        rows.append(row("largest per-pair collision frequency", worst["collision_rate"], None, method="dpsmpc-tracking",
+                        ci=worst["collision_rate_ci95"], robots=n, p=0.1, runs=run.result.runs))
+        ps, pci = _per_step(run)
+        rows.append(row("largest per-pair, per-step collision rate", ps, None, method="dpsmpc-tracking", ci=pci,
+                        robots=n))
+        rows.append(row("runs in which every robot reaches its goal", doc["all_goals_reached"], None,
+                        method="dpsmpc-tracking", robots=n))
+        rows.append(row("runs with a deadlock", doc["deadlocks"]["runs_with_deadlock"], None, method="dpsmpc-tracking",
+                        robots=n))
+        st = doc["network_step_time_ms"]["median"]
+        rows.append(row("network step, median (agents in sequence)", st / 1e3, None, method="dpsmpc-tracking",
+                        unit="s", robots=n))
+        rows.append(row("faster than real time (tau / network step)", 1.0 / (st / 1e3), None, method="dpsmpc-tracking",
+                        robots=n))
+        sizes.append(n)
+        net_ms.append(st)
+    losses = (0.0, 0.05, 0.2)
+    rates, cis = [], []
+    for q in losses:
+        r = _fleet_runs(ctx, 8, ctx.runs(30, 4), message_loss=q)
+        any_c = r.document["runs_with_any_collision"]
+        rates.append(any_c["rate"])
+        cis.append(any_c["ci95"])
+        rows.append(row("runs with any collision", any_c["rate"], None, method="dpsmpc-tracking", ci=any_c["ci95"],
+                        robots=8, message_loss=q))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    axes[0].loglog(sizes, net_ms, "o-")
+    axes[0].set_xlabel("robots")
+    axes[0].set_ylabel("network step, median (ms)")
+    axes[0].grid(alpha=0.3, which="both")
+    lo = [r - c[0] for r, c in zip(rates, cis)]
+    hi = [c[1] - r for r, c in zip(rates, cis)]
+    axes[1].errorbar(losses, rates, yerr=[lo, hi], fmt="o-", capsize=4)
+    axes[1].set_xlabel("probability q that a message is lost")
+    axes[1].set_ylabel("runs with any collision (8-robot swap)")
+    axes[1].grid(alpha=0.3)
+    save_figure(fig, ctx.out / "fleets.png")
+    return experiment("fleets", "Circle swaps of 8, 16 and 32 robots, and lost messages (beyond the thesis)", rows,
+                      ["fleets.png"],
+                      "Every robot goes to the antipodal point, so all meet in the middle; p_ij = 0.1 per pair and "
+                      "step, W = 0.01 I_4, all-to-all messages. Findings: (1) the guarantee is per step; in a jam "
+                      "pairs sit on their tightened boundaries for many steps, so the per-run frequency of a pair "
+                      "exceeds p_ij while the per-step rate does not; (2) the larger swaps end in deadlocks (the "
+                      "robots block each other in the middle) that the result documents list; (3) with a finite "
+                      "radio range (robots.comm_range) two robots can first hear each other when their plans, made "
+                      "without each other, already conflict: (8.38) then has no candidate and the shifted plan is "
+                      "applied, so all-to-all messages are used here; (4) a lost message leaves the receiver with "
+                      "the sender's plan of an earlier step, shifted, while the sender used the receiver's newest: "
+                      "the two halves of (8.38) no longer add up, and collisions rise with q. " + NOTES)
+
+
+EXPERIMENTS = {"fig-8.1": exp_fig_8_1, "fig-8.3": exp_fig_8_3, "fig-8.7": exp_fig_8_7, "fleets": exp_fleets}

@@ -1,0 +1,191 @@
+"""Chapter 8 (dpsmpc-tracking): the design's pieces, the user-error boundary, collision rates against the allowed
+risk with intervals, recursive feasibility, the information pattern (radio range), determinism and Dask actors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stochmpc._checks import InputError
+from stochmpc.cases import builtin_case, builtin_table, case_from_dict
+from stochmpc.cases.runner import run_case, scenario_for
+from stochmpc.cases.tracking import unicycle_model
+from stochmpc.design.stochastic_tracking import circle_faces, design_dpsmpc_tracking, tracking_matrix
+from stochmpc.sim.stats import clopper_pearson
+
+
+def test_tracking_matrix_of_the_double_integrator_holds_the_position_at_rest():
+    A, B, C = unicycle_model(0.5)
+    Mx, Mu = tracking_matrix(A, B, C)
+    z = np.array([3.0, -2.0])
+    np.testing.assert_allclose(Mx @ z, [3.0, 0.0, -2.0, 0.0], atol=1e-12)       # (8.9): at rest at z
+    np.testing.assert_allclose(Mu @ z, 0.0, atol=1e-12)
+    with pytest.raises(InputError, match=r"rank"):
+        tracking_matrix(A, B[:, :1], C)
+
+
+def test_outer_polygon_contains_the_circle_and_its_faces_avoid_the_axes():
+    H = circle_faces(16)
+    np.testing.assert_allclose(np.linalg.norm(H, axis=1), 1.0)
+    # a point outside the polygon {h'z <= 1} is outside the unit circle: every face is tangent to it
+    ang = np.linspace(0, 2 * np.pi, 721)
+    circle = np.column_stack([np.cos(ang), np.sin(ang)])
+    assert np.max(circle @ H.T) <= 1 + 1e-12
+    # no face points along an axis or a diagonal (a robot heading straight at an obstacle meets an edge)
+    for a in np.arange(8) * np.pi / 4:
+        assert np.max(H @ [np.cos(a), np.sin(a)]) < 1 - 1e-3
+    with pytest.raises(InputError, match="robots.faces"):
+        circle_faces(2)
+
+
+@pytest.mark.parametrize("edit, field", [
+    (lambda t: t["robots"]["fleet"][1].__setitem__("start", [0.5, 50.0]), "robots.fleet[1].start"),
+    (lambda t: t["robots"]["fleet"][0].__setitem__("radius", 0.0), "robots.fleet[0].radius"),
+    (lambda t: t["robots"]["fleet"][0].__setitem__("radius", -1.0), "robots.fleet[0].radius"),
+    (lambda t: t["robots"].__setitem__("p_pair", 1.5), "robots.p_pair"),
+    (lambda t: t["robots"].__setitem__("p_pair", 0.0), "robots.p_pair"),
+    (lambda t: t["robots"].__setitem__("faces", 2), "robots.faces"),
+    (lambda t: t["robots"].__setitem__("message_loss", 1.0), "robots.message_loss"),
+    (lambda t: t["robots"].__setitem__("obstacles", [{"centre": [90.0, 50.0], "radius": 3.0}]),
+     "robots.fleet[0].goal"),
+])
+def test_bad_fleet_input_names_the_field(edit, field):
+    t = builtin_table("robots-swap")
+    edit(t)
+    with pytest.raises(InputError) as err:
+        scenario_for(case_from_dict(t), "dpsmpc-tracking")
+    assert err.value.where == field
+
+
+def test_a_noisy_robot_case_refuses_the_robust_method():
+    with pytest.raises(InputError, match="use dpsmpc-tracking"):
+        scenario_for(builtin_case("robots-swap"), "dpc")
+
+
+def test_input_room_is_checked_at_design_time():
+    A, B, C = unicycle_model(0.2)
+    rows = np.vstack([np.eye(2), -np.eye(2)])
+    rb = [dict(name="r", A=A, B=B, C=C, W=0.1 * np.eye(4), radius=1.0, input_rows=rows, input_bounds=np.ones(4),
+               p_input=[0.1] * 4)]
+    # at tau = 0.2 s the steady input spread of the LQ gain under W = 0.1 I exceeds |u| <= 1 at p = 0.1
+    with pytest.raises(InputError, match=r"robots.fleet\[0\].p_input"):
+        design_dpsmpc_tracking(rb, N=10)
+
+
+@pytest.mark.slow
+def test_two_robot_swap_collides_less_often_than_allowed_and_never_falls_back():
+    run = run_case(builtin_case("robots-swap"), "dpsmpc-tracking", runs=120)
+    doc = run.document
+    c = doc["collisions"][0]
+    assert c["collision_rate_ci95"][1] <= 0.3                 # the per-run frequency, with its interval, below p_12
+    assert doc["fallback_steps"] == 0 and doc["infeasible_steps"] == 0
+    inputs = [r for r in doc["constraints"] if r["kind"] == "input"]
+    assert all(r["violation_ci95"][0] <= 0.1 for r in inputs)  # |u|_inf <= 1 w.p. 0.9 (8.6b)
+    assert doc["messages_per_step"] == 2.0 and doc["message_floats_per_step"] == 116.0
+
+
+@pytest.mark.slow
+def test_obstacle_rows_hold_per_step_at_the_allowed_risk():
+    run = run_case(builtin_case("robot-obstacle"), "dpsmpc-tracking", runs=100)
+    row = [r for r in run.document["constraints"] if r["kind"] == "obstacle"][0]
+    n = run.result.runs
+    for rate in row["violation_rate_by_step"]:
+        lo, _ = clopper_pearson(int(round(rate * n)), n)
+        assert lo <= 0.2                                       # no step is significantly above p^o
+    assert run.document["fallback_steps"] == 0
+
+
+def test_terminal_variance_stays_below_the_steady_state_bound():
+    _, sc = scenario_for(builtin_case("robots-swap"), "dpsmpc-tracking", steps=30)
+    agent = sc.agent_factories[0]()
+    rng = np.random.default_rng(1)
+    x = sc.x0[:4].copy()
+    d = agent.design
+    for _ in range(30):
+        u, _ = agent.step(x, [])
+        theta, xb, Xt = agent._plan
+        X = np.zeros((4, 4))
+        X[np.triu_indices(4)] = Xt
+        X = X + np.triu(X, 1).T
+        XN = agent._Fk[-1] @ X @ agent._Fk[-1].T + agent._X0[-1]
+        assert np.linalg.eigvalsh(d.Xbar - XN).min() >= -1e-9           # (8.21)
+        x = d.A @ x + d.B @ u + rng.normal(scale=0.3, size=4)
+
+
+def _three_robots(far_start):
+    t = builtin_table("robots-swap")
+    t["robots"]["comm_range"] = 40.0
+    t["robots"]["fleet"].append({"name": "r3", "start": far_start, "goal": [far_start[0], far_start[1] + 5.0]})
+    return case_from_dict(t)
+
+
+def test_a_robot_out_of_radio_range_does_not_change_the_others_decisions():
+    runs = []
+    for far in ([50.0, 300.0], [-80.0, 400.0]):
+        _, sc = scenario_for(_three_robots(far), "dpsmpc-tracking", steps=20)
+        runs.append(sc.run(np.random.SeedSequence(0), True))
+    a, b = runs
+    np.testing.assert_array_equal(a.u[:, :4], b.u[:, :4])            # r1 and r2: identical inputs
+    assert not np.array_equal(a.u[:, 4:], b.u[:, 4:])                 # r3 itself does differ
+    assert a.messages == b.messages > 0                               # r1 <-> r2 only: r3 is never in range
+
+
+def test_an_agent_refuses_messages_not_meant_for_it():
+    _, sc = scenario_for(builtin_case("robots-swap"), "dpsmpc-tracking", steps=5)
+    agent = sc.agent_factories[0]()
+    other = sc.agent_factories[1]()
+    msg = other.initial_outbox()[0]
+    with pytest.raises(InputError, match="addressed to agent"):
+        agent.step(sc.x0[:4], [msg._replace(receiver=1)])
+    with pytest.raises(InputError, match="its own message"):
+        agent.step(sc.x0[:4], [agent.initial_outbox()[0]._replace(receiver=0)])
+
+
+def test_same_seed_same_document_whatever_the_workers_and_losses_are_drawn_from_the_seed():
+    case = builtin_case("fleet-swap-8")
+    t = builtin_table("fleet-swap-8")
+    t["robots"]["message_loss"] = 0.2
+    lossy = case_from_dict(t)
+    one = run_case(case, "dpsmpc-tracking", runs=3, steps=40, workers=1).document
+    two = run_case(case, "dpsmpc-tracking", runs=3, steps=40, workers=2).document
+    for key in ("constraints", "collisions", "goal_reached", "messages_per_step", "cost_mean"):
+        assert one[key] == two[key]
+    l1 = run_case(lossy, "dpsmpc-tracking", runs=2, steps=40, workers=1).document
+    l2 = run_case(lossy, "dpsmpc-tracking", runs=2, steps=40, workers=2).document
+    assert l1["messages_per_step"] == l2["messages_per_step"] < one["messages_per_step"]
+    assert l1["cost_mean"] == l2["cost_mean"]
+
+
+def test_agents_as_dask_actors_give_the_identical_document():
+    distributed = pytest.importorskip("distributed")
+    case = builtin_case("robots-swap")
+    local = run_case(case, "dpsmpc-tracking", runs=1, steps=30).document
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cl, \
+            distributed.Client(cl) as client:
+        remote = run_case(case, "dpsmpc-tracking", runs=1, steps=30, agents_on_dask=client).document
+    for key in ("constraints", "collisions", "cost_mean", "messages_per_step"):
+        assert local[key] == remote[key]
+
+
+def test_design_round_trips_through_json(tmp_path):
+    from stochmpc.design.stochastic_tracking import SDPCDesign
+
+    design, _ = scenario_for(builtin_case("robot-obstacle"), "dpsmpc-tracking")
+    design.save(tmp_path / "d.json")
+    back = SDPCDesign.load(tmp_path / "d.json")
+    a, b = design.agents[0], back.agents[0]
+    np.testing.assert_array_equal(a.obstacles, b.obstacles)
+    np.testing.assert_array_equal(a.faces, b.faces)
+    assert a.f_obstacle == b.f_obstacle
+
+
+def test_unicycle_plant_runs_and_checks_collisions_between_samples():
+    t = builtin_table("robots-swap")
+    t["robots"]["plant"] = "unicycle"
+    run = run_case(case_from_dict(t), "dpsmpc-tracking", runs=1, steps=60, keep_trajectories=1)
+    rec = run.result.records[0]
+    fine = rec.extras["fine"]
+    assert fine.shape[0] == 60 * 20                                    # every integration step of (7.49)
+    gap = np.linalg.norm(fine[:, 0] - fine[:, 1], axis=1) - 3.0
+    # the document's smallest gap covers those steps and the positions right after each sample's noise
+    assert run.document["collisions"][0]["min_distance"] <= gap.min() + 1e-12
