@@ -282,7 +282,7 @@ def _stats(t: np.ndarray) -> dict:
 
 
 def run_bench(json_path=None, quick: bool = False,
-              parts=("latency", "peers", "memory", "throughput", "scaling", "scaling-network", "tracking"),
+              parts=("latency", "peers", "memory", "throughput", "scaling", "scaling-network", "tracking", "fleets"),
               out=print) -> dict:
     """Measure and print; write JSON to ``json_path`` if given.
 
@@ -392,9 +392,22 @@ def run_bench(json_path=None, quick: bool = False,
                   f"{1e3 * r['agent_step_ms_p95']:6.1f}), network step {1e3 * r['network_step_ms_median']:6.1f} us"
                   + (f" | centralised tracking MPC of the collective system {1e3 * r['centralised_step_ms_median']:6.1f}"
                      " us" if "centralised_step_ms_median" in r else ""))
+    fleets = None
+    if "fleets" in parts:
+        from .experiments.chapter8 import fleet_bench
+
+        fleets = fleet_bench(quick=quick)
+        for r in fleets:
+            o = r["orca"]
+            print(f"dpsmpc-tracking {r['robots']:3d}-robot swap: agent step {1e3 * r['agent_step_ms_median']:6.1f} us, "
+                  f"network step {r['network_step_ms_median']:6.2f} ms ({r['real_time_factor']:.0f}x real time), "
+                  f"runs with a collision {r['runs_with_any_collision']:.2f}, all goals {r['all_goals_reached']:.2f}"
+                  + (f" | ORCA: step {o['step_ms_median']:.2f} ms, runs with a collision "
+                     f"{o['runs_with_any_collision']:.2f}, all at goal after {o['time_all_at_goal_s']} s" if o else
+                     " | ORCA: pip install 'stochmpc[bench]' (pyrvo)"))
     doc = {"machine": platform.machine(), "python": platform.python_version(), "entries": entries,
            "peers": peers, "memory": memory, "throughput": throughput, "scaling": scaling,
-           "scaling_network": network, "tracking": tracking}
+           "scaling_network": network, "tracking": tracking, "fleets": fleets}
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(doc, indent=2))

@@ -273,12 +273,11 @@ class SDPCAgent(RemoteStep):
                 raise InputError("inbox", f"robot {self.name!r} got its own message")
             if msg.step != self.t - 1:
                 raise InputError("inbox", f"robot {self.name!r} at step {self.t} got a message of step {msg.step}")
-            v = np.asarray(msg.values, dtype=float)
-            if v.size != 2 + 5 * (N + 1) + 1:
-                raise InputError("inbox", f"robot {self.name!r} got a plan of {v.size} numbers")
-            self._heard[msg.sender] = Plan(v[:2], v[2:2 + 2 * (N + 1)].reshape(N + 1, 2),
-                                           v[2 + 2 * (N + 1):-1].reshape(N + 1, 3), float(v[-1]), msg.step)
-        for j in [j for j, pl in self._heard.items() if self.t - 1 - pl.sent > self.memory]:
+            if len(msg.values) != 2 + 5 * (N + 1) + 1:
+                raise InputError("inbox", f"robot {self.name!r} got a plan of {len(msg.values)} numbers")
+            self._heard[msg.sender] = (msg.values, msg.step)
+        stale = [j for j, (_, sent) in self._heard.items() if self.t - 1 - sent > self.memory]
+        for j in stale:
             del self._heard[j]
 
     def _window(self, plan: Plan) -> tuple[np.ndarray, np.ndarray]:
@@ -377,20 +376,22 @@ class SDPCAgent(RemoteStep):
         tilde[:no] = d.obstacles
         sign, dist, f, share, zbar = self._obs_sign, self._obs_dist, self._obs_f, self._obs_share, self._obs_zbar
         if nb:
-            sgn = []
-            radii = []
-            for k, (j, plan) in enumerate(self._heard.items()):
-                pos_j, var_j = self._window(plan)
-                centres[no + k] = pos_j
-                var[no + k] = own_var + var_j
-                tilde[no + k] = plan.z_tilde
-                sgn.append(1.0 if self.index < j else -1.0)
-                radii.append(d.radius + plan.radius)
-            sign = np.concatenate([sign, sgn])
-            dist = np.concatenate([dist, radii])
+            # every neighbour's plan at once: values (nb, L), windows shifted by each plan's age
+            V = np.array([v for v, _ in self._heard.values()])
+            sent = np.array([st for _, st in self._heard.values()])
+            ids = np.array(list(self._heard.keys()))
+            L2 = 2 + 2 * (N + 1)
+            pos = V[:, 2:L2].reshape(nb, N + 1, 2)
+            vj = V[:, L2:-1].reshape(nb, N + 1, 3)
+            idx = np.minimum((self.t - sent)[:, None] + self._ks[None, :], N)
+            centres[no:] = np.take_along_axis(pos, idx[:, :, None], axis=1)
+            var[no:] = own_var[None] + np.take_along_axis(vj, idx[:, :, None], axis=1)
+            tilde[no:] = V[:, :2]
+            sign = np.concatenate([sign, np.where(self.index < ids, 1.0, -1.0)])
+            dist = np.concatenate([dist, d.radius + V[:, -1]])
             f = np.concatenate([f, np.full(nb, d.f_pair)])
             share = np.concatenate([share, np.full(nb, 0.5)])
-            zbar = np.vstack([zbar, np.tile(self._zbar_pair, (nb, 1))])
+            zbar = np.vstack([zbar, np.broadcast_to(self._zbar_pair, (nb, len(self._zbar_pair)))])
         s3 = sign[:, None, None]
         delta = s3 * ((own_pos[None] - centres) @ H.T) - dist[:, None, None] \
             - np.sqrt(np.maximum(var @ self._face_q, 0)) * f[:, None, None]                  # (8.30), (8.36)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ..cases import builtin_table, case_from_dict
+from ..cases import builtin_case, builtin_table, case_from_dict
 from ..cases.runner import run_case
 from ..report.animate import animate_robots
 from ..report.plots import plot_fleet
@@ -223,3 +223,82 @@ def exp_fleets(ctx: Context) -> dict:
 
 
 EXPERIMENTS = {"fig-8.1": exp_fig_8_1, "fig-8.3": exp_fig_8_3, "fig-8.7": exp_fig_8_7, "fleets": exp_fleets}
+
+
+def orca_swap(n: int, runs: int = 5, seed: int = 0, max_speed: float = 3.0, substeps: int = 4) -> dict | None:
+    """ORCA (the RVO2 library through ``pyrvo``) on ``fleet-swap-n`` with the same noise draws as dpsmpc-tracking.
+
+    Each robot prefers the velocity towards its goal (capped at ``max_speed``); every tau the same w as in the fleet
+    runs is added to its position and velocity. Returns collisions (fraction of runs, per pair at most), the time
+    until every robot is within the goal tolerance, and the step time; None when pyrvo is not installed.
+    """
+    try:
+        import pyrvo
+    except ImportError:
+        return None
+    import time
+
+    t = builtin_table(f"fleet-swap-{n}")
+    case = case_from_dict(t)
+    spec = case.tracking
+    fo = spec.fleet
+    M = spec.network.M
+    starts = spec.x0.reshape(M, 4)[:, [0, 2]]
+    goals = np.array([s[-1][1] for s in spec.setpoints])
+    radius = float(fo["radii"][0])
+    tau = spec.tau
+    steps = case.simulation.steps
+    L = np.linalg.cholesky(fo["W"] + 1e-15 * np.eye(4))
+    hit_runs, done_times, step_times = 0, [], []
+    for k in range(runs):
+        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(k,)))
+        w = np.stack([rng.standard_normal((steps, 4)) @ L.T for _ in range(M)], axis=1)   # as simulate_fleet draws
+        sim = pyrvo.RVOSimulator(tau / substeps, 15.0, 10, 5.0, 5.0, radius, max_speed)
+        for p in starts:
+            sim.add_agent((float(p[0]), float(p[1])))
+        collided, done = False, None
+        for s in range(steps):
+            t0 = time.perf_counter()
+            for _ in range(substeps):
+                for i in range(M):
+                    pos = sim.get_agent_position(i)
+                    d = goals[i] - np.array([pos.x, pos.y])
+                    dist = np.hypot(*d)
+                    v = d / dist * min(max_speed, dist / tau) if dist > 1e-9 else np.zeros(2)
+                    sim.set_agent_pref_velocity(i, (float(v[0]), float(v[1])))
+                sim.do_step()
+            step_times.append(time.perf_counter() - t0)
+            P = np.array([[sim.get_agent_position(i).x, sim.get_agent_position(i).y] for i in range(M)])
+            V = np.array([[sim.get_agent_velocity(i).x, sim.get_agent_velocity(i).y] for i in range(M)])
+            P += w[s][:, [0, 2]]
+            V += w[s][:, [1, 3]]
+            for i in range(M):
+                sim.set_agent_position(i, (float(P[i, 0]), float(P[i, 1])))
+                sim.set_agent_velocity(i, (float(V[i, 0]), float(V[i, 1])))
+            gaps = np.linalg.norm(P[:, None] - P[None], axis=2) + np.eye(M) * 1e9
+            collided |= bool(np.any(gaps < 2 * radius))
+            if done is None and np.all(np.linalg.norm(P - goals, axis=1) <= spec.goal_tolerance):
+                done = (s + 1) * tau
+        hit_runs += collided
+        done_times.append(done)
+    reached = [d for d in done_times if d is not None]
+    return {"robots": n, "runs": runs, "runs_with_any_collision": hit_runs / runs,
+            "all_at_goal_runs": len(reached) / runs, "time_all_at_goal_s": float(np.median(reached)) if reached else None,
+            "step_ms_median": 1e3 * float(np.median(step_times))}
+
+
+def fleet_bench(quick: bool = False) -> list[dict]:
+    """``stochmpc bench`` part 'fleets': dpsmpc-tracking on the circle swaps (agent step, network step, real-time
+    factor, collisions) beside ORCA on the same swaps and noise draws (when pyrvo is installed)."""
+    out = []
+    for n in (8, 16, 32):
+        runs = 1 if quick else 3
+        doc = run_case(builtin_case(f"fleet-swap-{n}"), "dpsmpc-tracking", runs=runs).document
+        net = doc["network_step_time_ms"]["median"]
+        out.append({"robots": n, "runs": runs, "agent_step_ms_median": doc["agent_step_time_ms"]["median"],
+                    "network_step_ms_median": net, "real_time_factor": 1e3 / net,
+                    "runs_with_any_collision": doc["runs_with_any_collision"]["rate"],
+                    "all_goals_reached": doc["all_goals_reached"],
+                    "runs_with_deadlock": doc["deadlocks"]["runs_with_deadlock"],
+                    "orca": orca_swap(n, runs=runs)})
+    return out
