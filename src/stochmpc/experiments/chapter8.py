@@ -165,17 +165,44 @@ def _fleet_runs(ctx: Context, n: int, runs: int, **robots):
     return _run(ctx, f"fleet-swap-{n}", runs, **robots)
 
 
+def _engaged(run, contact: float) -> tuple[int, int]:
+    """(collisions, pair-steps) over the pair-steps whose plan at t put the pair within ``contact`` at t + 1: the
+    steps at which (8.35) is active, where the realised collision frequency can be compared with p_ij."""
+    hits = total = 0
+    for rec in run.result.records:
+        plans, y = rec.extras["plans"], rec.extras["y"]
+        M = plans.shape[1]
+        iu = np.triu_indices(M, 1)
+        for t in range(len(plans)):
+            planned = np.linalg.norm(plans[t][iu[0], 1] - plans[t][iu[1], 1], axis=1)
+            real = y[t + 1].reshape(M, 2)
+            dist = np.linalg.norm(real[iu[0]] - real[iu[1]], axis=1)
+            near = planned < contact
+            total += int(near.sum())
+            hits += int(np.sum(dist[near] < 3.0))
+    return hits, total
+
+
 def exp_fleets(ctx: Context) -> dict:
+    from ..sim.stats import clopper_pearson
+
     rows, sizes, net_ms = [], [], []
     for n, full, quick in ((8, 20, 4), (16, 10, 2), (32, 5, 1)):
-        run = _fleet_runs(ctx, n, ctx.runs(full, quick))
+        runs = ctx.runs(full, quick)
+        run = _fleet_runs(ctx, n, runs, keep=runs)
         doc = run.document
         worst = max(doc["collisions"], key=lambda c: c["collision_rate"])
         rows.append(row("largest per-pair collision frequency", worst["collision_rate"], None, method="dpsmpc-tracking",
                         ci=worst["collision_rate_ci95"], robots=n, p=0.1, runs=run.result.runs))
-        ps, pci = _per_step(run)
-        rows.append(row("largest per-pair, per-step collision rate", ps, None, method="dpsmpc-tracking", ci=pci,
-                        robots=n))
+        pair_rows = [r for r in doc["constraints"] if r["kind"] == "collision"]
+        busiest = max(pair_rows, key=lambda r: r["violation_rate"])
+        rows.append(row("largest per-pair collision rate per step (over all runs and steps)", busiest["violation_rate"],
+                        None, method="dpsmpc-tracking", ci=busiest["violation_ci95"], robots=n, p=0.1))
+        hits, total = _engaged(run, 6.0)
+        if total:
+            rows.append(row("collision frequency over the pair-steps planned within 6 (where (8.35) is active)",
+                            hits / total, None, method="dpsmpc-tracking", ci=clopper_pearson(hits, total), robots=n,
+                            p=0.1, pair_steps=total))
         rows.append(row("runs in which every robot reaches its goal", doc["all_goals_reached"], None,
                         method="dpsmpc-tracking", robots=n))
         rows.append(row("runs with a deadlock", doc["deadlocks"]["runs_with_deadlock"], None, method="dpsmpc-tracking",
@@ -213,7 +240,10 @@ def exp_fleets(ctx: Context) -> dict:
                       "Every robot goes to the antipodal point, so all meet in the middle; p_ij = 0.1 per pair and "
                       "step, W = 0.01 I_4, all-to-all messages. Findings: (1) the guarantee is per step; in a jam "
                       "pairs sit on their tightened boundaries for many steps, so the per-run frequency of a pair "
-                      "exceeds p_ij while the per-step rate does not; (2) the larger swaps end in deadlocks (the "
+                      "exceeds p_ij. Over the pair-steps at which a pair's plan brings it within 6 (the steps at which "
+                      "(8.35) is active) the realised collision frequency is below p_ij; the per-step rows treat "
+                      "steps as independent, which in a jam they are not, so their intervals are too narrow; (2) the "
+                      "larger swaps end in deadlocks (the "
                       "robots block each other in the middle) that the result documents list; (3) with a finite "
                       "radio range (robots.comm_range) two robots can first hear each other when their plans, made "
                       "without each other, already conflict: (8.38) then has no candidate and the shifted plan is "
