@@ -189,3 +189,18 @@ def test_unicycle_plant_runs_and_checks_collisions_between_samples():
     gap = np.linalg.norm(fine[:, 0] - fine[:, 1], axis=1) - 3.0
     # the document's smallest gap covers those steps and the positions right after each sample's noise
     assert run.document["collisions"][0]["min_distance"] <= gap.min() + 1e-12
+
+
+def test_optimised_gains_solve_the_sdp_and_keep_the_pair_apart():
+    t = builtin_table("robots-swap")
+    t["controller"]["gains"] = "optimised"
+    run = run_case(case_from_dict(t), "dpsmpc-tracking", runs=1, steps=60, keep_trajectories=1)
+    doc = run.document
+    assert doc["fallback_steps"] == 0
+    assert doc["strategy_counts"]["predict"] > 0                      # S2 went through the SDP at least once
+    assert doc["collisions"][0]["min_distance"] > 0
+    fixed = run_case(builtin_case("robots-swap"), "dpsmpc-tracking", runs=1, steps=60).document
+    assert doc["cost_mean"] != fixed["cost_mean"]                    # a different controller, on the same draws
+    with pytest.raises(InputError, match="controller.gains"):
+        t["controller"]["gains"] = "best"
+        case_from_dict(t)

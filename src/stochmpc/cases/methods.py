@@ -234,7 +234,7 @@ def _build_dpc(case):
 
 def _build_dpsmpc_tracking(case):
     """Chapter 8, fixed gains (8.48): one design per robot, once; one agent factory per robot."""
-    from ..control.stochastic_tracking import SDPCAgent
+    from ..control.stochastic_tracking import SDPCAgent, SDPCOptimisedAgent
     from ..design.stochastic_tracking import design_dpsmpc_tracking
 
     spec = case.tracking
@@ -253,7 +253,12 @@ def _build_dpsmpc_tracking(case):
                                     p_pair=fo["p_pair"], p_obstacle=fo["p_obstacle"], obstacles=fo["obstacles"],
                                     terminal_noise_scale=c.terminal_noise_scale)
     x0 = spec.network.split(spec.x0)
-    factories = tuple(partial(SDPCAgent, a, x0[i], spec.setpoints[i]) for i, a in enumerate(design.agents))
+    if o.get("gains", "fixed") == "optimised":          # (8.22): S2 as an SDP; room for every obstacle and robot
+        others = len(fo["obstacles"]) + spec.network.M - 1
+        factories = tuple(partial(SDPCOptimisedAgent, a, x0[i], spec.setpoints[i], None, max(others, 1))
+                          for i, a in enumerate(design.agents))
+    else:
+        factories = tuple(partial(SDPCAgent, a, x0[i], spec.setpoints[i]) for i, a in enumerate(design.agents))
     return design, factories
 
 
@@ -319,7 +324,9 @@ METHODS: dict[str, Method] = {
                               "robots with independent dynamics (8.1), |u|_inf <= u_max w.p. 1 - p_input (8.6b), "
                               "probabilistic obstacle (8.29)-(8.32) and collision (8.35)-(8.38) avoidance on the outer "
                               "r-gon (8.26), terminal rows (8.39)-(8.47), S1/S2 initialisation; fixed LQ gains, one "
-                              "QP per initialisation; plans broadcast within radio range",
+                              "QP per initialisation (controller.gains = optimised: S2 as the SDP (8.22) with gains "
+                              "optimised on-line, LMIs (3.30)-(3.31), (8.7b), (8.21)); plans broadcast within radio "
+                              "range",
                               _build_dpsmpc_tracking, family="fleet"),
 }
 

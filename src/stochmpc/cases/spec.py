@@ -471,7 +471,7 @@ def _network_case(data: dict, default_name: str) -> Case:
 
 
 TRACKING_CONTROLLER_KEYS = {"method", "horizon", "Q", "R", "T", "gamma", "epsilon", "reference_weight", "z_fraction",
-                            "terminal_share", "gain", "gain_R", "tightening", "lam", "terminal_noise_scale"}
+                            "terminal_share", "gain", "gain_R", "tightening", "lam", "terminal_noise_scale", "gains"}
 
 
 def _tracking_case(data: dict, default_name: str) -> Case:
@@ -508,6 +508,10 @@ def _tracking_case(data: dict, default_name: str) -> Case:
                "tau": spec.tau, **spec.design}
     if "lam" in ctrl:
         options["lam"] = as_scalar("controller.lam", ctrl["lam"], positive=True)
+    gains = ctrl.get("gains", "fixed")
+    if gains not in ("fixed", "optimised"):
+        raise InputError("controller.gains", f"must be 'fixed' (8.48) or 'optimised' (8.22), got {gains!r}")
+    options["gains"] = gains
     spec = dataclasses.replace(spec, design=options)
     controller = ControllerSpec(method=method, horizon=horizon, Q=sla.block_diag(*Q), R=sla.block_diag(*R),
                                 tightening=tight, terminal_noise_scale=tns)

@@ -26,10 +26,12 @@ NOTES = (
 
 
 def _run(ctx: Context, name: str, runs, plant: str | None = None, tau: float | None = None, keep: int = 0,
-         **robots):
-    key = (name, runs, plant, tau, keep, tuple(sorted(robots.items())))
+         gains: str | None = None, **robots):
+    key = (name, runs, plant, tau, keep, gains, tuple(sorted(robots.items())))
     if key not in ctx.cache:
         t = builtin_table(name)
+        if gains is not None:
+            t["controller"]["gains"] = gains
         if plant is not None:
             t["robots"]["plant"] = plant
         if tau is not None:
@@ -126,6 +128,19 @@ def exp_fig_8_3(ctx: Context) -> dict:
     cu = u.document["collisions"][0]
     rows.append(row("collision frequency on the unicycle (7.49)", cu["collision_rate"], 0.29, method="dpsmpc-tracking",
                     ci=cu["collision_rate_ci95"], plant="unicycle"))
+    # optimised gains (8.22) beside fixed (8.48) on the same draws (the first runs of the same seed)
+    k = ctx.runs(20, 2)
+    opt = _run(ctx, "robots-swap", k, gains="optimised")
+    fix = _run(ctx, "robots-swap", k)
+    co = opt.document["collisions"][0]
+    rows.append(row("collision frequency, optimised gains (8.22)", co["collision_rate"], 0.29,
+                    method="dpsmpc-tracking", ci=co["collision_rate_ci95"], gains="optimised", runs=k))
+    rows.append(row("mean closed-loop cost, optimised / fixed gains (same draws)",
+                    opt.document["cost_mean"] / fix.document["cost_mean"], None, method="dpsmpc-tracking", runs=k))
+    rows.append(row("agent step, median, optimised gains (S2 an SDP, Clarabel)",
+                    opt.document["agent_step_time_ms"]["median"] / 1e3, None, method="dpsmpc-tracking", unit="s"))
+    rows.append(row("agent step, median, fixed gains (one QP per initialisation)",
+                    fix.document["agent_step_time_ms"]["median"] / 1e3, None, method="dpsmpc-tracking", unit="s"))
     return experiment("fig-8.3", "Probabilistic collision avoidance of two robots (§8.4.2)", rows,
                       ["fig-8.2.png", "fig-8.3.png"],
                       "Our collision frequency is well below the thesis' 0.29 (and below p_12). The robots meet head "
