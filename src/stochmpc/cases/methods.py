@@ -218,7 +218,8 @@ def _build_dpc(case):
     if case.tracking is None:
         raise InputError("method", "dpc tracks set-points of a network: it needs a [tracking] or [robots] case")
     spec = case.tracking
-    design = design_dpc(spec.network, **spec.design)
+    # the Chapter 8 keys (gains, lam) are not the Chapter 7 design's
+    design = design_dpc(spec.network, **{k: v for k, v in spec.design.items() if k not in ("gains", "lam")})
     y0 = spec.y0
     for i, a in enumerate(design.agents):
         yi = y0[sum(b.C.shape[0] for b in design.agents[:i]):][:a.C.shape[0]]
