@@ -54,6 +54,29 @@ class Controller(Protocol):
         """Input u_t for the measured state x_t."""
 
 
+class SetpointSchedule:
+    """Piecewise-constant set-points [(step, value), ...] from step 0 on, for the tracking agents (Chapters 7-8)."""
+
+    def __init__(self, setpoints, size: int, who: str):
+        from .._checks import InputError
+
+        sp = sorted((int(k), np.asarray(y, dtype=float).reshape(-1)) for k, y in setpoints)
+        if not sp or sp[0][0] != 0:
+            raise InputError("setpoints", f"{who}: the first set-point must start at step 0")
+        for _, y in sp:
+            if y.size != size:
+                raise InputError("setpoints", f"{who}: a set-point has {y.size} entries, it has {size} outputs")
+        self.items = sp
+
+    def at(self, t: int) -> np.ndarray:
+        """The set-point in force at step t."""
+        sp = self.items
+        k = len(sp) - 1
+        while sp[k][0] > t:
+            k -= 1
+        return sp[k][1]
+
+
 class RemoteStep:
     """``step_record`` for agents run remotely (Dask actors): one call returns the input, the outbox, the step's
     info as a plain tuple and the seconds the step took on the worker."""

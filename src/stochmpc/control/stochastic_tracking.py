@@ -27,7 +27,7 @@ import numpy as np
 
 from .._checks import InputError
 from ..design.stochastic_tracking import SDPCAgentDesign
-from .base import InfeasibleStart, RemoteStep, StepInfo, accept_design, adopt_offline
+from .base import InfeasibleStart, RemoteStep, SetpointSchedule, StepInfo, accept_design, adopt_offline
 from .qp import prediction_matrices
 
 BROADCAST = -1        # receiver of a broadcast message: whoever is in range
@@ -85,10 +85,7 @@ class SDPCAgent(RemoteStep):
         self.design = accept_design(design, SDPCAgentDesign, "stochmpc.design.stochastic_tracking")
         self.index, self.name = design.index, design.name
         self._x0 = np.asarray(start, dtype=float)
-        sp = sorted((int(k), np.asarray(g, dtype=float).reshape(-1)) for k, g in setpoints)
-        if not sp or sp[0][0] != 0 or any(g.size != design.C.shape[0] for _, g in sp):
-            raise InputError("setpoints", f"robot {self.name!r}: set-points from step 0 with {design.C.shape[0]} entries")
-        self._setpoints = sp
+        self._setpoints = SetpointSchedule(setpoints, design.C.shape[0], f"robot {self.name!r}")
         self.memory = design.N if memory is None else int(memory)
         adopt_offline(self, "dpsmpc-tracking-agent", self._build_offline)
         self.info = StepInfo()
@@ -247,11 +244,8 @@ class SDPCAgent(RemoteStep):
         self.counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0}
 
     def setpoint(self, t: int) -> np.ndarray:
-        sp = self._setpoints
-        k = len(sp) - 1
-        while sp[k][0] > t:
-            k -= 1
-        return sp[k][1]
+        """z_G^[i] at step t."""
+        return self._setpoints.at(t)
 
     # ------------------------------------------------------------------ messages
     def _broadcast(self, step: int) -> list:

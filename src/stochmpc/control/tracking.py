@@ -29,7 +29,7 @@ import numpy as np
 
 from .._checks import InputError
 from ..design.tracking import DPCAgentDesign
-from .base import InfeasibleStart, RemoteStep, StepInfo, accept_design, adopt_offline
+from .base import InfeasibleStart, RemoteStep, SetpointSchedule, StepInfo, accept_design, adopt_offline
 from .distributed import Message
 from .qp import ParametricQP, condensed_cost, prediction_matrices
 
@@ -57,14 +57,7 @@ class DPCAgent(RemoteStep):
         self.design = accept_design(design, DPCAgentDesign, "stochmpc.design.tracking.design_dpc")
         self.index, self.name = design.index, design.name
         self._start = {k: np.array(v, dtype=float) for k, v in start.items()}
-        sp = sorted((int(k), np.asarray(y, dtype=float).reshape(-1)) for k, y in setpoints)
-        if not sp or sp[0][0] != 0:
-            raise InputError("setpoints", f"agent {self.name!r}: the first set-point must start at step 0")
-        for _, y in sp:
-            if y.size != design.C.shape[0]:
-                raise InputError("setpoints", f"agent {self.name!r}: a set-point has {y.size} entries, the agent has "
-                                 f"{design.C.shape[0]} outputs")
-        self._setpoints = sp
+        self._setpoints = SetpointSchedule(setpoints, design.C.shape[0], f"agent {self.name!r}")
         self.check_invariants = bool(check_invariants)
         adopt_offline(self, "dpc-agent", self._build_offline)
         self.info = StepInfo()
@@ -232,11 +225,7 @@ class DPCAgent(RemoteStep):
 
     def setpoint(self, t: int) -> np.ndarray:
         """y_set-point^[i] at step t."""
-        sp = self._setpoints
-        k = len(sp) - 1
-        while sp[k][0] > t:
-            k -= 1
-        return sp[k][1]
+        return self._setpoints.at(t)
 
     # ------------------------------------------------------------------ on-line
     def step(self, x: np.ndarray, inbox) -> tuple[np.ndarray, list[Message]]:
