@@ -221,15 +221,15 @@ class SDPCAgent(RemoteStep):
         self._obs_f = np.full(no, d.f_obstacle)
         self._obs_share = np.ones(no)
         self._obs_zbar = np.tile(self._zbar_faces, (no, 1))
-        self._base_G = np.vstack([self._fixed_G, self._eq_G])
-        self._base_G0 = np.vstack([self._fixed_G0, self._eq_G0])
-        self._base_b = np.concatenate([self._fixed_b, np.zeros(n)])
         # the problem with the equality (8.39) only, in closed form: theta = -Hi f + Hi E' S (e + E Hi f);
         # it is the optimum whenever it satisfies the inequality rows, and a lower bound otherwise
         Hi = np.linalg.inv(self._H)
         E = self._eq_G
         Sk = np.linalg.inv(E @ Hi @ E.T)
-        self._kkt = (Hi, Hi @ E.T @ Sk, E @ Hi)
+        # theta* = Lx x_bar_t + Lg goal (linear maps built once)
+        HiEtS, EHi = Hi @ E.T @ Sk, E @ Hi
+        self._Lx = -Hi @ self._Fx + HiEtS @ (-self._eq_G0 + EHi @ self._Fx)
+        self._Lg = (-Hi + HiEtS @ EHi) @ self._Fg
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -241,6 +241,8 @@ class SDPCAgent(RemoteStep):
         zvar = self._zs.reshape(N + 1, 3)                                   # variances from 0 (III, IV)
         self._own = Plan(z0.copy(), np.tile(z0, (N + 1, 1)), zvar.copy(), d.radius, -1)
         self._heard = {}
+        self._cap = -1
+        self._allocate(len(d.obstacle_radii) + 1)
         self.counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0}
 
     def setpoint(self, t: int) -> np.ndarray:
@@ -298,18 +300,20 @@ class SDPCAgent(RemoteStep):
             theta, xb, Xp = self._plan
             candidates.append(("predict", self._pred.Ox[1] @ xb + self._pred.Gx[1] @ theta[:self._nv],
                                self._next_packed(Xp)))
+        threshold = first_b - (ROW_TOL + 1e-9 * float(np.abs(first_b).max())) if first_b.size else None
         for name, x0, Xt in candidates:
             # the k = 0 coupling rows hold x_bar_t alone: conditions on the initialisation, not QP rows
-            if first_b.size and np.any(first_a @ x0 < first_b - ROW_TOL - 1e-9 * float(np.abs(first_b).max())):
+            if threshold is not None and (first_a @ x0 < threshold).any():
                 continue
             free, bound = self._equality_optimum(x0, Xt, goal)
             if best is not None and bound >= best[1]:
                 continue                       # not even its relaxation beats the candidate already found
             b = b0 - G0 @ x0
             nt = tight_q.shape[0]
+            ne = d.n                                  # rows 0..n-1: the terminal equality
             if nt:
-                b[:nt] -= np.sqrt(np.maximum(tight_q @ Xt + tight_s, 0.0)) * tight_f
-            if np.max(G @ free - b) <= 0:
+                b[ne:ne + nt] -= np.sqrt(np.maximum(tight_q @ Xt + tight_s, 0.0)) * tight_f
+            if np.max(G[ne:] @ free - b[ne:]) <= 0:
                 sol = (free, bound)            # the relaxation's optimum is admissible: it is the optimum
             else:
                 sol = self._solve(G, b, x0, Xt, goal)
@@ -361,80 +365,112 @@ class SDPCAgent(RemoteStep):
         nb = len(self._heard)
         if no + nb == 0:
             self._avoid = None
-            return (self._base_G, self._base_b, self._base_G0, self._tight_q, self._tight_s, self._tight_f,
+            r = self._r_fixed
+            return (self._Gb[:r], self._bb[:r], self._G0b[:r], self._tight_q, self._tight_s, self._tight_f,
                     np.zeros((0, d.n)), np.zeros(0))
-        centres = np.empty((no + nb, N, 2))
-        var = np.empty((no + nb, N, 3))
-        tilde = np.empty((no + nb, 2))
-        centres[:no] = d.obstacles[:, None, :]
-        var[:no] = own_var
-        tilde[:no] = d.obstacles
-        sign, dist, f, share, zbar = self._obs_sign, self._obs_dist, self._obs_f, self._obs_share, self._obs_zbar
+        o = no + nb
+        if o > self._cap:
+            self._allocate(o)
+        # the 'others' buffers hold the obstacles' constant rows first; the neighbours' rows are written here
+        centres, var_o, tilde = self._o_centres[:o], self._o_var[:o], self._o_tilde[:o]
+        sign, dist, f, share, zbar_f = (self._o_sign[:o], self._o_dist[:o], self._o_f[:o], self._o_share[:o],
+                                        self._o_zbar_f[:o])
         if nb:
             # every neighbour's plan at once: values (nb, L), windows shifted by each plan's age
             V = np.array([v for v, _ in self._heard.values()])
-            sent = np.array([st for _, st in self._heard.values()])
-            ids = np.array(list(self._heard.keys()))
+            sent = np.fromiter((st for _, st in self._heard.values()), dtype=float, count=nb)
+            ids = np.fromiter(self._heard.keys(), dtype=float, count=nb)
             L2 = 2 + 2 * (N + 1)
-            pos = V[:, 2:L2].reshape(nb, N + 1, 2)
-            vj = V[:, L2:-1].reshape(nb, N + 1, 3)
-            idx = np.minimum((self.t - sent)[:, None] + self._ks[None, :], N)
-            centres[no:] = np.take_along_axis(pos, idx[:, :, None], axis=1)
-            var[no:] = own_var[None] + np.take_along_axis(vj, idx[:, :, None], axis=1)
+            idx = np.minimum((self.t - sent)[:, None] + self._ks[None, :], N).astype(int)
+            rows_ = np.arange(nb)[:, None]
+            centres[no:] = V[:, 2:L2].reshape(nb, N + 1, 2)[rows_, idx]
+            var_o[no:] = V[:, L2:-1].reshape(nb, N + 1, 3)[rows_, idx]
             tilde[no:] = V[:, :2]
-            sign = np.concatenate([sign, np.where(self.index < ids, 1.0, -1.0)])
-            dist = np.concatenate([dist, d.radius + V[:, -1]])
-            f = np.concatenate([f, np.full(nb, d.f_pair)])
-            share = np.concatenate([share, np.full(nb, 0.5)])
-            zbar = np.vstack([zbar, np.broadcast_to(self._zbar_pair, (nb, len(self._zbar_pair)))])
+            sign[no:] = np.where(self.index < ids, 1.0, -1.0)
+            dist[no:] = d.radius + V[:, -1]
         s3 = sign[:, None, None]
-        delta = s3 * ((own_pos[None] - centres) @ H.T) - dist[:, None, None] \
-            - np.sqrt(np.maximum(var @ self._face_q, 0)) * f[:, None, None]                  # (8.30), (8.36)
+        proj = own_pos @ H.T                                                                 # (N, r)
+        delta = s3 * (proj[None] - centres @ H.T) - dist[:, None, None] \
+            - np.sqrt(np.maximum((own_var[None] + var_o) @ self._face_q, 0)) * f[:, None, None]   # (8.30), (8.36)
         best = np.argmax(delta, axis=2)                                                      # (8.31), (8.37)
-        dbest = np.take_along_axis(delta, best[:, :, None], axis=2)[:, :, 0]
+        dbest = delta.max(axis=2)
         # a' (z_k - z_{k|t-1}) >= -share delta with a = sign h: rows -a' z_k <= -(a' z_{k|t-1} - share delta)
-        bvals = sign[:, None] * np.einsum("okj,kj->ok", H[best], own_pos) - share[:, None] * dbest + ROW_MARGIN
-        Gk = s3 * self._face_G[best, self._ks[None, :]]                                      # (o, N, nth)
-        G0k = s3 * self._face_G0[best, self._ks[None, :]]
+        ks = self._ks[None, :]
+        bvals = sign[:, None] * proj[ks, best] - share[:, None] * dbest + ROW_MARGIN
+        Gk = s3 * self._face_G[best, ks]                                                     # (o, N, nth)
+        G0k = s3 * self._face_G0[best, ks]
         first_a = -G0k[:, 0]                                                                 # k = 0: on x_bar_t
         first_b = bvals[:, 0] - ROW_MARGIN            # x_bar_t is not a decision: no margin to ask of it
         # the rows on z~ with the steady-state variance (8.42)-(8.47)
-        dt = sign[:, None] * ((zt - tilde) @ H.T) - dist[:, None] - zbar * f[:, None]
+        dt = sign[:, None] * ((zt - tilde) @ H.T) - dist[:, None] - zbar_f
         lt = np.argmax(dt, axis=1)
         az = sign[:, None] * H[lt]
-        bz = az @ zt - share * dt[np.arange(no + nb), lt] + ROW_MARGIN
+        bz = az @ zt - share * dt.max(axis=1) + ROW_MARGIN
         # the same rows in position space, a' z_bar_k >= b (k = 1..N-1) and a' z~ >= b, for the optimised variant
         self._avoid = (sign[:, None, None] * H[best], bvals, az, bz)
-        Gz = np.zeros((no + nb, self._nth))
-        Gz[:, self._nv:] = -az
-        G = np.vstack([self._fixed_G, Gk[:, 1:].reshape(-1, self._nth), Gz, self._eq_G])
-        G0 = np.vstack([self._fixed_G0, G0k[:, 1:].reshape(-1, d.n), np.zeros((no + nb, d.n)), self._eq_G0])
-        b0 = np.concatenate([self._fixed_b, -bvals[:, 1:].ravel(), -bz, np.zeros(d.n)])
-        return G, b0, G0, self._tight_q, self._tight_s, self._tight_f, first_a, first_b
+        # into the buffers: [terminal equality (8.39); fixed rows; horizon rows k = 1..N-1; rows on z~]
+        r0 = self._r_fixed
+        r1 = r0 + o * (N - 1)
+        r2 = r1 + o
+        self._Gb[r0:r1] = Gk[:, 1:].reshape(-1, self._nth)
+        self._G0b[r0:r1] = G0k[:, 1:].reshape(-1, d.n)
+        self._bb[r0:r1] = -bvals[:, 1:].ravel()
+        self._Gb[r1:r2, self._nv:] = -az
+        self._bb[r1:r2] = -bz
+        return (self._Gb[:r2], self._bb[:r2], self._G0b[:r2], self._tight_q, self._tight_s, self._tight_f,
+                first_a, first_b)
+
+    def _allocate(self, others: int) -> None:
+        """Row buffers with room for ``others`` obstacles and neighbours; the fixed rows written once."""
+        d = self.design
+        n, N = d.n, d.N
+        nf = self._fixed_G.shape[0]
+        rows = n + nf + others * N
+        self._Gb = np.zeros((rows, self._nth))
+        self._G0b = np.zeros((rows, n))
+        self._bb = np.zeros(rows)
+        self._Gb[:n], self._G0b[:n] = self._eq_G, self._eq_G0
+        self._Gb[n:n + nf], self._G0b[n:n + nf], self._bb[n:n + nf] = self._fixed_G, self._fixed_G0, self._fixed_b
+        self._r_fixed = n + nf
+        self._cap = others
+        # the 'others': obstacles (constant) first, then room for neighbours (filled each step)
+        no, r = len(d.obstacle_radii), d.faces.shape[0]
+        self._o_centres = np.zeros((others, N, 2))
+        self._o_centres[:no] = d.obstacles[:, None, :]
+        self._o_var = np.zeros((others, N, 3))                 # the obstacles' own variance is zero
+        self._o_tilde = np.zeros((others, 2))
+        self._o_tilde[:no] = d.obstacles
+        self._o_sign = np.ones(others)
+        self._o_dist = np.zeros(others)
+        self._o_dist[:no] = d.radius + d.obstacle_radii
+        self._o_f = np.full(others, d.f_pair)
+        self._o_f[:no] = d.f_obstacle
+        self._o_share = np.full(others, 0.5)
+        self._o_share[:no] = 1.0
+        self._o_zbar_f = np.tile(self._zbar_pair * d.f_pair, (others, 1))
+        self._o_zbar_f[:no] = self._zbar_faces * d.f_obstacle
+        del r
 
     def _equality_optimum(self, x0, Xt, goal):
         """The minimiser of (8.48) with the terminal equality (8.39) only, and its value (J_m + J_v)."""
-        Hi, HiEtS, EHi = self._kkt
+        theta = self._Lx @ x0 + self._Lg @ goal
         f = self._Fx @ x0 + self._Fg @ goal
-        e = -self._eq_G0 @ x0
-        Hf = Hi @ f
-        theta = -Hf + HiEtS @ (e + EHi @ f)
         val = 0.5 * theta @ self._H @ theta + f @ theta + x0 @ self._Yx @ x0 + goal @ self.design.T @ goal
         return theta, float(val + self._lam @ Xt + self._c0)
 
     def _solve(self, G, b, x0, Xt, goal):
         """The QP (8.48) for one initialisation: (theta, J_m + J_v) or None when it has no solution.
 
-        ``G`` ends with the n rows of the terminal equality (8.39); their right-hand side in ``b`` is exact."""
+        ``G`` starts with the n rows of the terminal equality (8.39); their right-hand side in ``b`` is exact."""
         d = self.design
         neq = d.n
         sense = self._sense.get(b.size)
         if sense is None:
             sense = np.zeros(b.size, dtype=np.int32)
-            sense[-neq:] = EQUALITY
+            sense[:neq] = EQUALITY
             self._sense[b.size] = sense
         lower = np.full(b.size, -1e30)
-        lower[-neq:] = b[-neq:]
+        lower[:neq] = b[:neq]
         f = self._Fx @ x0 + self._Fg @ goal
         sol, fval, flag, _ = daqp.solve(self._H, f, G, b, lower, sense)
         if flag not in (1, 2):
@@ -442,7 +478,7 @@ class SDPCAgent(RemoteStep):
         theta = np.asarray(sol)
         res = G @ theta - b
         scale = 1e-6 * max(1.0, float(np.abs(b).max()))
-        if res.max() > scale or np.abs(res[-neq:]).max() > scale:
+        if res.max() > scale or np.abs(res[:neq]).max() > scale:
             return None
         jm = float(fval + x0 @ self._Yx @ x0 + goal @ d.T @ goal)
         return theta, jm + float(self._lam @ Xt + self._c0)
@@ -592,6 +628,9 @@ class SDPCOptimisedAgent(SDPCAgent):
         best = None
         if not (fb.size and np.any(fa @ x < fb - ROW_TOL - 1e-9 * float(np.abs(fb).max()))):
             b = b0 - G0 @ x
+            ne, nt = d.n, tq.shape[0]
+            if nt:                                      # the input rows' variance from X_t = 0
+                b[ne:ne + nt] -= np.sqrt(np.maximum(ts, 0.0)) * tf
             sol = self._solve(G, b, x, self._zero_tri, goal)
             if sol is not None:
                 best = ("reset", sol[1], sol[0])
