@@ -88,6 +88,10 @@ def test_unicycles_reach_their_goals_by_45s_without_collision_between_samples():
         assert gap.min() == pytest.approx(min(c["min_distance"] for c in doc["collisions"]
                                               if c["between"] == [f"r{i + 1}", f"r{j + 1}"]))
     assert doc["deadlocks"]["runs_with_deadlock"] == 0
+    # contract §6: a robot pair is a coupling row naming its two agents; local rows name their agent
+    pairs = [r for r in doc["constraints"] if r["kind"] == "coupling"]
+    assert [r["agents"] for r in pairs] == [["r1", "r2"], ["r1", "r3"], ["r2", "r3"]]
+    assert all("agent" in r for r in doc["constraints"] if r["kind"] in ("state", "input"))
     # each robot sends y~ and its set-point to both others
     assert doc["messages_per_step"] == 6.0 and doc["message_floats_per_step"] == 24.0
 

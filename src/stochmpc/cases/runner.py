@@ -136,7 +136,7 @@ def run_case(case: Case, method: str | None = None, *, runs: int | None = None, 
         for row, c in zip(doc["constraints"], scenario.constraints):
             if c.agent is not None:
                 row["agent"] = scenario.names[c.agent]
-        for row, (i, j) in zip([r for r in doc["constraints"] if r["kind"] == "collision"], scenario.pairs):
+        for row, (i, j) in zip([r for r in doc["constraints"] if r["kind"] == "coupling"], scenario.pairs):
             row["agents"] = [scenario.names[i], scenario.names[j]]
     elif case.tracking is not None:
         doc.update(tracking_fields(case, result, design, design_s))

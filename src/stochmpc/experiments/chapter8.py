@@ -48,7 +48,7 @@ def t_tau(name: str) -> float:
     return float(builtin_table(name)["robots"]["tau"])
 
 
-def _per_step(run, kinds=("collision", "obstacle")) -> tuple[float, list]:
+def _per_step(run, kinds=("coupling", "obstacle")) -> tuple[float, list]:
     """The largest per-step violation rate over the collision rows, with its interval."""
     from ..sim.stats import clopper_pearson
 
@@ -209,7 +209,7 @@ def exp_fleets(ctx: Context) -> dict:
         worst = max(doc["collisions"], key=lambda c: c["collision_rate"])
         rows.append(row("largest per-pair collision frequency", worst["collision_rate"], None, method="dpsmpc-tracking",
                         ci=worst["collision_rate_ci95"], robots=n, p=0.1, runs=run.result.runs))
-        pair_rows = [r for r in doc["constraints"] if r["kind"] == "collision"]
+        pair_rows = [r for r in doc["constraints"] if r["kind"] == "coupling"]
         busiest = max(pair_rows, key=lambda r: r["violation_rate"])
         rows.append(row("largest per-pair collision rate per step (over all runs and steps)", busiest["violation_rate"],
                         None, method="dpsmpc-tracking", ci=busiest["violation_ci95"], robots=n, p=0.1))

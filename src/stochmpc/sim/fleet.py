@@ -57,7 +57,7 @@ class FleetScenario:
         M = len(self.names)
         pairs = [(i, j) for i in range(M) for j in range(i + 1, M)]
         rows = [LimitRow(f"{n}: |u|_inf <= {self.u_max:g}", "input", i, self.p_input) for i, n in enumerate(self.names)]
-        rows += [LimitRow(f"no collision {self.names[i]}-{self.names[j]}", "collision", None, self.p_pair)
+        rows += [LimitRow(f"no collision {self.names[i]}-{self.names[j]}", "coupling", None, self.p_pair)
                  for i, j in pairs]
         rows += [LimitRow(f"no collision {n}-obstacle {h + 1}", "obstacle", i, self.p_obstacle)
                  for i, n in enumerate(self.names) for h in range(len(self.obstacles))]

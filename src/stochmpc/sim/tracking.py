@@ -32,7 +32,7 @@ class LimitRow:
     """A scalar row checked in the closed loop (hard: ``p`` is 0)."""
 
     name: str
-    kind: str                 # state / input / coupling / collision
+    kind: str                 # state / input / coupling (a coupling constraint or a robot pair) / obstacle
     agent: int | None
     p: float = 0.0
 
@@ -75,7 +75,7 @@ class TrackingScenario:
         for _, _, name in net.coupling_constraints:
             rows.append(LimitRow(name, "coupling", None))
         for i, j in net.collision_pairs:
-            rows.append(LimitRow(f"no collision {net.agents[i].name}-{net.agents[j].name}", "collision", None))
+            rows.append(LimitRow(f"no collision {net.agents[i].name}-{net.agents[j].name}", "coupling", None))
         object.__setattr__(self, "constraints", tuple(rows))
 
     def run(self, seed: np.random.SeedSequence, keep_trajectory: bool = False) -> RunRecord:
