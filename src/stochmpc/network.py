@@ -81,8 +81,34 @@ class Coupling:
     A: np.ndarray
 
 
+class _Agents:
+    """What both network kinds share: their agents in order, by name, and the agents' blocks of a collective vector."""
+
+    @property
+    def M(self) -> int:
+        """Number of subsystems."""
+        return len(self.agents)
+
+    @property
+    def names(self) -> list[str]:
+        return [a.name for a in self.agents]
+
+    def index(self, name: str) -> int:
+        return self._index[name]
+
+    def offsets(self, dim: str = "n") -> np.ndarray:
+        """Start of each agent's block in the collective vector of ``dim`` (``n``, ``m``, ``nw``, ``p``)."""
+        sizes = [getattr(a, dim) for a in self.agents]
+        return np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+
+    def split(self, x: np.ndarray, dim: str = "n") -> list[np.ndarray]:
+        """A collective vector cut into the agents' blocks."""
+        off = self.offsets(dim)
+        return [x[off[i]:off[i + 1]] for i in range(self.M)]
+
+
 @dataclass(frozen=True, eq=False)
-class Network:
+class Network(_Agents):
     """M subsystems and their dynamic couplings; the collective system (6.3) on demand.
 
     Parameters
@@ -137,18 +163,6 @@ class Network:
         object.__setattr__(self, "_out", [sorted(v) for v in out])
 
     # ------------------------------------------------------------------ structure
-    @property
-    def M(self) -> int:
-        """Number of subsystems."""
-        return len(self.agents)
-
-    @property
-    def names(self) -> list[str]:
-        return [a.name for a in self.agents]
-
-    def index(self, name: str) -> int:
-        return self._index[name]
-
     def neighbours(self, i: int) -> list[int]:
         """N_i = {j : A_ij != 0}: the agents whose states enter agent i's dynamics (6.1)."""
         return list(self._into[i])
@@ -163,11 +177,6 @@ class Network:
             return self.agents[i].A
         blk = self._blocks.get((i, j))
         return blk if blk is not None else np.zeros((self.agents[i].n, self.agents[j].n))
-
-    def offsets(self, dim: str = "n") -> np.ndarray:
-        """Start of each agent's block in the collective state (``n``), input (``m``) or noise (``nw``) vector."""
-        sizes = [getattr(a, dim) for a in self.agents]
-        return np.concatenate([[0], np.cumsum(sizes)]).astype(int)
 
     # ------------------------------------------------------------------ the collective system (6.3)
     def collective_A(self, sparse: bool = False):
@@ -211,12 +220,6 @@ class Network:
                 out.append(ChanceConstraint(c.kind, v, c.b, c.p, f"{a.name}: {c.name}"))
                 owner.append(i)
         return out, owner
-
-    def split(self, x: np.ndarray, dim: str = "n") -> list[np.ndarray]:
-        """A collective vector cut into the agents' blocks."""
-        off = self.offsets(dim)
-        return [x[off[i]:off[i + 1]] for i in range(self.M)]
-
 
 class BlockNoise(NoiseModel):
     """Independent noise blocks w = (w_1, ..., w_M), each with its own law (the collective w of (6.3)).
@@ -356,7 +359,7 @@ class CollisionPair:
 
 
 @dataclass(frozen=True, eq=False)
-class InteractionNetwork:
+class InteractionNetwork(_Agents):
     """M subsystems (7.1) coupled through (7.2), with coupling constraints (7.3); the collective model (7.5).
 
     ``radii`` (agent name -> disc radius) and ``pairs`` describe robots whose outputs are positions.
@@ -432,17 +435,6 @@ class InteractionNetwork:
         object.__setattr__(self, "_radii", radii)
 
     # ------------------------------------------------------------------ structure (7.2)-(7.4)
-    @property
-    def M(self) -> int:
-        return len(self.agents)
-
-    @property
-    def names(self) -> list[str]:
-        return [a.name for a in self.agents]
-
-    def index(self, name: str) -> int:
-        return self._index[name]
-
     def L(self, i: int, j: int) -> np.ndarray | None:
         return self._L.get((i, j))
 
@@ -476,10 +468,6 @@ class InteractionNetwork:
         """Everyone j sends to: its dynamic out-neighbours and its constraint neighbours."""
         return sorted(set(self.dynamic_influenced(j)) | set(self.constraint_neighbours(j)))
 
-    def offsets(self, dim: str = "n") -> np.ndarray:
-        sizes = [getattr(a, dim) for a in self.agents]
-        return np.concatenate([[0], np.cumsum(sizes)]).astype(int)
-
     # ------------------------------------------------------------------ the collective model (7.5)
     def block(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
         """(A_ij, B_ij): A_ii, B_ii on the diagonal, E_i L_ij Cz_j and E_i L_ij Dz_j off it."""
@@ -501,6 +489,3 @@ class InteractionNetwork:
             rows_B.append(np.hstack([b[1] for b in blocks]))
         return np.vstack(rows_A), np.vstack(rows_B), sla.block_diag(*[a.C for a in self.agents])
 
-    def split(self, x: np.ndarray, dim: str = "n") -> list[np.ndarray]:
-        off = self.offsets(dim)
-        return [x[off[i]:off[i + 1]] for i in range(self.M)]
