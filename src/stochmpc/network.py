@@ -84,6 +84,18 @@ class Coupling:
 class _Agents:
     """What both network kinds share: their agents in order, by name, and the agents' blocks of a collective vector."""
 
+    def _indexed_agents(self) -> tuple[tuple, dict]:
+        """The agents as a tuple and name -> position; at least one agent, names unique."""
+        agents = tuple(self.agents)
+        if not agents:
+            raise InputError("agents", "a network needs at least one agent")
+        index = {}
+        for k, a in enumerate(agents):
+            if a.name in index:
+                raise InputError(f"agents[{k}].name", f"duplicate agent name {a.name!r}")
+            index[a.name] = k
+        return agents, index
+
     @property
     def M(self) -> int:
         """Number of subsystems."""
@@ -123,14 +135,7 @@ class Network(_Agents):
     _index: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self):
-        agents = tuple(self.agents)
-        if not agents:
-            raise InputError("agents", "a network needs at least one agent")
-        index = {}
-        for k, a in enumerate(agents):
-            if a.name in index:
-                raise InputError(f"agents[{k}].name", f"duplicate agent name {a.name!r}")
-            index[a.name] = k
+        agents, index = self._indexed_agents()
         seen = set()
         checked = []
         for k, c in enumerate(self.couplings):
@@ -372,14 +377,7 @@ class InteractionNetwork(_Agents):
     radii: dict | None = None
 
     def __post_init__(self):
-        agents = tuple(self.agents)
-        if not agents:
-            raise InputError("agents", "a network needs at least one agent")
-        index = {}
-        for k, a in enumerate(agents):
-            if a.name in index:
-                raise InputError(f"agents[{k}].name", f"duplicate agent name {a.name!r}")
-            index[a.name] = k
+        agents, index = self._indexed_agents()
 
         def agent(where, name):
             if name not in index:
