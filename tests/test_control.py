@@ -101,6 +101,35 @@ def test_exact_plan_check_rejects_a_violating_plan(double_integrator):
     assert not c._admissible(plan, 1)
 
 
+def test_closed_form_s2_is_the_sdps_optimum(double_integrator):
+    """The certified closed form of S2 gives the plans the SDP gives (1e-6), on the same draws, and is used."""
+    system, noise, cons = double_integrator
+    d = design_psmpc(system, noise, cons, 1e-3, 1.0, 6, variant="optimised", tightening="cantelli")
+    fast, ref = OptimisedGainPSMPC(d), OptimisedGainPSMPC(d)
+    ref.use_closed_form = False
+    ref.ATTEMPTS = ({"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},)  # the SDP near exact
+    rng = np.random.default_rng(5)
+    x = np.array([4.2, -2.9, 0.4, -0.3])
+    checked = 0
+    for _ in range(40):
+        if ref._prev is not None and fast._prev is not None:
+            cand = fast._shifted_candidate()
+            closed = fast._closed_form_predict(cand, fast.t)
+            if closed is not None:
+                sdp = ref._solve_predict(cand, fast.t)
+                np.testing.assert_allclose(closed.ubar, sdp.ubar, atol=1e-6)
+                np.testing.assert_allclose(closed.gains[0] @ cand.X0,
+                                           sdp.gains[0] @ cand.X0, atol=1e-6)
+                np.testing.assert_allclose(closed.cost, sdp.cost, rtol=1e-6)
+                checked += 1
+        u_fast, u_ref = fast.step(x), ref.step(x)
+        np.testing.assert_allclose(u_fast, u_ref, atol=1e-6)
+        assert fast.info.strategy == ref.info.strategy
+        x = system.step(x, u_fast, noise.sample(rng, 1)[0])
+    assert checked >= 5 and fast.counts["closed_form"] >= 5 and ref.counts["closed_form"] == 0
+    assert fast.counts["sdp"] >= 1                    # the corner start needs the SDP at first
+
+
 def test_sparse_formulation_applies_the_dense_formulations_inputs():
     """SparseFixedGainPSMPC is the same controller on a block-banded QP (PIQP) instead of the condensed one."""
     from functools import partial

@@ -11,14 +11,12 @@ chosen by the same sequential procedure. The control law is (5.5), u = u_bar + K
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 
 from .._checks import InputError, as_vector
 from ..design.output_feedback import OutputFeedbackDesign
 from .base import StepInfo
-from .psmpc import FixedGainPSMPC
+from .psmpc import FixedGainPSMPC, solve_compiled
 
 
 class OutputFeedbackPSMPC:
@@ -104,6 +102,7 @@ class OptimisedOutputFeedbackPSMPC:
 
     method = "psmpc-of"
     measures = "output"
+    SOLVER_OPTIONS: dict = {}          # Clarabel's defaults
 
     def __init__(self, design: OutputFeedbackDesign, x_hat0, constraints_from: int = 0,
                  iterations: int = 3, tolerance: float = 1e-3, growth: float = 0.05):
@@ -298,8 +297,6 @@ class OptimisedOutputFeedbackPSMPC:
 
     def _solve(self, xbar0, S11, S22, t, strategy):
         """S1 or S2 by the convex-concave iterations; the cheapest checked plan, or None."""
-        import cvxpy as cp
-
         d, n = self.design, self.design.n
         prob = self._problems[strategy]
         P, sdp = prob["params"], prob["problem"]
@@ -321,14 +318,8 @@ class OptimisedOutputFeedbackPSMPC:
                 lin = (1.0 + self.growth) * Mk + 1e-3 * max(1e-12, float(np.linalg.eigvalsh(Mk).max())) * np.eye(n)
                 P["Mlin"][k].value = lin
                 P["Mt"][k].value = np.linalg.inv(lin)
-            try:
-                with warnings.catch_warnings():
-                    # an inaccurate solution is not trusted anyway: every plan is checked below
-                    warnings.simplefilter("ignore")
-                    sdp.solve(solver=cp.CLARABEL)
-            except cp.error.SolverError:
-                break
-            if sdp.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+            # an inaccurate solution is not trusted anyway: every plan is checked below
+            if not solve_compiled(sdp, self.SOLVER_OPTIONS, accept_inaccurate=True):
                 break
             ubar = np.array(ubar_v.value)
             K = np.array([d.K if (k == 0 and strategy == "reset") else

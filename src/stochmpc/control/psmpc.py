@@ -27,6 +27,7 @@ with parameters x_bar_{t|t-1}, X_{t|t-1}.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -668,6 +669,13 @@ class OptimisedGainPSMPC(_PSMPCBase):
     (the P-block splits into its mean and covariance parts and the cost is linear in P), and
     (3.30) is taken in its Schur-reduced form X_{i+1} - Bw W Bw' >= (A X_i + B G_i) X_i^{-1} (.)',
     which does not need W to be invertible. Same optimum, smaller cones.
+
+    Before the SDP, S2 tries its certified closed form: the unconstrained minimiser of J_m with the Riccati gains
+    of J_v (``design.gains_s1``, which do not depend on X_0). Their sum is a lower bound of the SDP's value over
+    every feasible point (the LMIs only over-estimate the covariances, and Q, R, S >= 0); when that pair also
+    satisfies every row of the SDP exactly ((3.10), (3.13), (3.20), (3.21) on its own covariances), it is feasible
+    with the lower bound as its cost, hence the SDP's optimum, and the SDP is not solved. ``counts`` says how
+    often each path ran.
     """
 
     method = "psmpc"
@@ -680,6 +688,9 @@ class OptimisedGainPSMPC(_PSMPCBase):
             raise InputError("preview", "psmpc (optimised gains) does not take a preview; use psmpc-fixed")
         super().__init__(design, constraints_from, None, reset_policy)
         self._build_sdp()
+        H, F, _ = self._mean_cost_in_ubar()
+        self._free_mean = -np.linalg.solve(H, F)              # unconstrained argmin of J_m: u = L x_bar_0
+        self.counts = {"sdp": 0, "closed_form": 0}
 
     def _build_sdp(self):
         import cvxpy as cp
@@ -738,35 +749,30 @@ class OptimisedGainPSMPC(_PSMPCBase):
     # first try: no iterative refinement (about 20 % faster here, same optimum); every plan is then
     # checked exactly, and a plan that fails the check is re-solved with Clarabel's defaults
     ATTEMPTS = ({"iterative_refinement_enable": False}, {})
+    use_closed_form = True          # False: every S2 through the SDP (the reference path of the tests)
 
     def _solve_sdp(self, options: dict) -> bool:
-        """Solve S2 on Clarabel from cvxpy's compiled parametric program; True if optimal.
+        """Solve S2 on Clarabel from cvxpy's compiled parametric program; True if optimal."""
+        return solve_compiled(self._sdp, options)
 
-        ``get_problem_data`` on a DPP problem only re-applies the parameters (set-up once,
-        update vectors); the solution is unpacked without dual variables, which we do not use.
-        Any incompatibility with cvxpy's internals falls back to ``Problem.solve``.
-        """
-        import cvxpy as cp
-
-        try:
-            data, chain, inv = self._sdp.get_problem_data(cp.CLARABEL)
-            raw = chain.reductions[-1].solve_via_data(data, False, False, dict(options))
-            for item in inv:
-                if getattr(item, "solver_options", ()) is None:
-                    item.solver_options = {}
-            primal = _PrimalOnly(raw.x, raw.s, raw.status, raw.solve_time, raw.iterations, raw.obj_val)
-            self._sdp.unpack_results(primal, chain, inv)
-        except cp.error.SolverError:
-            return False
-        except Exception:  # noqa: BLE001 - internals changed: take the public path
-            try:
-                self._sdp.solve(solver=cp.CLARABEL, **options)
-            except cp.error.SolverError:
-                return False
-        return self._sdp.status == cp.OPTIMAL
+    def _closed_form_predict(self, candidate: Plan, t: int) -> Plan | None:
+        """The S2 optimum when the unconstrained minimiser with the Riccati gains satisfies every row, else None."""
+        d = self.design
+        ubar = (self._free_mean @ candidate.xbar0).reshape(d.N, d.m)
+        plan = Plan(candidate.xbar0, candidate.X0, ubar, d.gains_s1, 0.0, "predict", candidate.accumulated)
+        if not self._admissible(plan, t, tol=0.0):
+            return None
+        plan.cost = self._mean_cost(candidate.xbar0, ubar) + self._variance_cost(candidate.X0, d.gains_s1)
+        return plan
 
     def _solve_predict(self, candidate: Plan, t: int) -> Plan | None:
         d = self.design
+        if self.use_closed_form:
+            plan = self._closed_form_predict(candidate, t)
+            if plan is not None:
+                self.counts["closed_form"] += 1
+                return plan
+        self.counts["sdp"] += 1
         self._p_xbar0.value = candidate.xbar0
         self._p_X0.value = 0.5 * (candidate.X0 + candidate.X0.T)
         relax = np.zeros(self._p_relax.shape)
@@ -820,6 +826,38 @@ class _PrimalOnly:
     def __init__(self, x, s, status, solve_time, iterations, obj_val):
         self.x, self.s, self.z = x, s, None
         self.status, self.solve_time, self.iterations, self.obj_val = status, solve_time, iterations, obj_val
+
+
+def solve_compiled(problem, options: dict, accept_inaccurate: bool = False) -> bool:
+    """Solve a DPP cvxpy problem on Clarabel from its compiled parametric program; True if optimal.
+
+    ``get_problem_data`` on a DPP problem only re-applies the parameters (set up once, vectors updated); the
+    solution is unpacked without dual variables, which the controllers do not use. Any incompatibility with
+    cvxpy's internals falls back to ``Problem.solve``.
+    """
+    import cvxpy as cp
+
+    try:
+        data, chain, inv = problem.get_problem_data(cp.CLARABEL)
+        raw = chain.reductions[-1].solve_via_data(data, False, False, dict(options))
+        for item in inv:
+            if getattr(item, "solver_options", ()) is None:
+                item.solver_options = {}
+        primal = _PrimalOnly(raw.x, raw.s, raw.status, raw.solve_time, raw.iterations, raw.obj_val)
+        with warnings.catch_warnings():
+            # an inaccurate solution is not trusted anyway: every plan is checked exactly by its controller
+            warnings.simplefilter("ignore")
+            problem.unpack_results(primal, chain, inv)
+    except cp.error.SolverError:
+        return False
+    except Exception:  # noqa: BLE001 - internals changed: take the public path
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                problem.solve(solver=cp.CLARABEL, **options)
+        except cp.error.SolverError:
+            return False
+    return problem.status == cp.OPTIMAL or (accept_inaccurate and problem.status == cp.OPTIMAL_INACCURATE)
 
 
 def make_psmpc_controller(design: PSMPCDesign, constraints_from: int = 0):
