@@ -11,12 +11,14 @@ import numpy as np
 from .._checks import InputError
 from ..control.nominal import NominalMPC
 from ..control.output_feedback import OptimisedOutputFeedbackPSMPC, OutputFeedbackPSMPC
+from ..control.prs import IndirectFeedbackSMPC, RecoveryInitSMPC
 from ..control.psmpc import FixedGainPSMPC, OptimisedGainPSMPC, SparseFixedGainPSMPC
 from ..control.robust import RobustMPC
 from ..control.scenario import ScenarioMPC
 from ..control.tube import AverageViolationMPC, TubeMPC
 from ..design.nominal import design_nominal
 from ..design.output_feedback import design_psmpc_of, design_psmpc_of_lmi
+from ..design.prs import design_prs_smpc
 from ..design.psmpc import PSMPCDesign, design_psmpc
 from ..design.robust import design_robust
 from ..design.scenario import design_scenario
@@ -75,11 +77,16 @@ def _design_from_case(case, variant: str) -> PSMPCDesign:
                             terminal_noise_scale=c.terminal_noise_scale, terminal_inputs=c.terminal_inputs,
                             terminal_set=c.terminal_set)
     except InputError as err:
-        where = err.where
-        if where.startswith("constraints[") and "]" in where:
-            i = int(where[len("constraints["):where.index("]")])
-            where = f"constraints[{case.constraint_source[i]}]{where[where.index(']') + 1:]}"
-        raise InputError(_FIELDS.get(where, where), err.what) from None
+        raise _as_case_error(case, err) from None
+
+
+def _as_case_error(case, err: InputError) -> InputError:
+    """A design's error, renamed to the case-file field it comes from."""
+    where = err.where
+    if where.startswith("constraints[") and "]" in where:
+        i = int(where[len("constraints["):where.index("]")])
+        where = f"constraints[{case.constraint_source[i]}]{where[where.index(']') + 1:]}"
+    return InputError(_FIELDS.get(where, where), err.what)
 
 
 SPARSE_FROM = 1000  # N * m from which "auto" takes the sparse QP (measured crossover ~1300 at n = 4, m = 1)
@@ -113,6 +120,22 @@ def _build_of_optimised(case):
     _no_preview(case, "psmpc-of")
     design = _design_from_case(case, "of-optimised")
     return design, partial(OptimisedOutputFeedbackPSMPC, design, case.simulation.x0, case.simulation.constraints_from)
+
+
+def _build_prs(case, method: str):
+    """ifsmpc / rismpc: the fixed-gain PRS design once; the controller takes the case's preview, if any."""
+    c = case.controller
+    if c.input_bounds != "probabilistic":
+        raise InputError("controller.input_bounds", f"{c.input_bounds!r} is an option of psmpc-of-fixed only")
+    terminal = c.terminal_constraint if c.terminal_set else "none"
+    try:
+        design = design_prs_smpc(case.system, case.noise, list(case.constraints), c.Q, c.R, c.horizon,
+                                 method=method, tightening=c.tightening, gain_R=c.gain_R, terminal=terminal,
+                                 terminal_noise_scale=c.terminal_noise_scale, terminal_inputs=c.terminal_inputs)
+    except InputError as err:
+        raise _as_case_error(case, err) from None
+    controller = IndirectFeedbackSMPC if method == "ifsmpc" else RecoveryInitSMPC
+    return design, partial(controller, design, case.simulation.constraints_from, case.preview)
 
 
 def _baseline(case, make_design, controller, preview: bool = True):
@@ -308,6 +331,16 @@ METHODS: dict[str, Method] = {
                        "control gains optimised on-line (LMIs (5.61)-(5.69), convex-concave iterations for "
                        "M~ = M^-1), linearised tightening (5.32); gaussian or cantelli",
                        _build_of_optimised),
+    "ifsmpc": Method("ifsmpc", "beyond the thesis (Hewing, Wabersich & Zeilinger 2020)",
+                     "state feedback; additive white noise with known covariance, any support; indirect feedback: "
+                     "the nominal z is never reset (z_0 = z_{1|t-1}), the measurement enters the cost; fixed tube "
+                     "gain K (LQ of gain_R), rows tightened by the error's PRS after t + k steps (gaussian, cantelli "
+                     "or quantile (2.22)); terminal set or z_N = 0 (controller.terminal_constraint); one QP per step",
+                     partial(_build_prs, method="ifsmpc")),
+    "rismpc": Method("rismpc", "beyond the thesis (Hewing & Zeilinger 2018)",
+                     "state feedback; as ifsmpc, but z_0 = x_t whenever that problem is feasible, else the recovery "
+                     "z_0 = z_{1|t-1}; nominal cost; one or two QPs per step",
+                     partial(_build_prs, method="rismpc")),
     "dpsmpc": Method("dpsmpc", "Ch. 6 (6.29)",
                      "network case; dynamically coupled subsystems (6.1), local state/input chance constraints, any "
                      "noise law with known covariance (gaussian or cantelli); decentralised gain (LMI or local LQ), "

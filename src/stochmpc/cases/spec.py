@@ -48,7 +48,7 @@ CONTROLLER_KEYS = {"method", "horizon", "Q", "R", "Q_L", "tightening", "epsilon"
                    "terminal_inputs", "tube_inputs", "terminal_horizon", "av_loss", "av_floor", "av_cap",
                    "av_forgetting", "av_max_relaxed", "terminal_set", "overrides", "robust_policy", "gain_R",
                    "reset_policy", "qp_formulation", "explicit_regions", "gain", "variance_weights",
-                   "nominal_set_scale"}
+                   "nominal_set_scale", "terminal_constraint"}
 SIMULATION_KEYS = {"x0", "steps", "runs", "seed", "constraints_from"}
 TIGHTENINGS = ("gaussian", "cantelli", "quantile")
 
@@ -84,6 +84,7 @@ class ControllerSpec:
     gain: str = "auto"                    # dpsmpc: decentralised K by LMI, local LQ, or LQ when it satisfies all assumptions
     variance_weights: str = "auto"        # dpsmpc: weights of the bound (6.13): Lemma 5's uniform count or proportional
     nominal_set_scale: float | None = None   # dpsmpc: theta of X_hat_0 = theta s (§6.3 trade-off); None: automatic
+    terminal_constraint: str = "set"      # ifsmpc/rismpc: z_N in the terminal set, or z_N = 0 ("origin", as ampyc)
 
 
 @dataclass(frozen=True)
@@ -290,7 +291,9 @@ def _parse_controller(t: dict, system: LinearSystem) -> ControllerSpec:
         variance_weights=_choice("controller.variance_weights", t.get("variance_weights", "auto"),
                                  ("auto", "uniform", "proportional")),
         nominal_set_scale=(as_scalar("controller.nominal_set_scale", t["nominal_set_scale"], positive=True)
-                           if "nominal_set_scale" in t else None))
+                           if "nominal_set_scale" in t else None),
+        terminal_constraint=_choice("controller.terminal_constraint", t.get("terminal_constraint", "set"),
+                                    ("set", "origin")))
 
 
 def _parse_overrides(t: dict, system: LinearSystem) -> dict:

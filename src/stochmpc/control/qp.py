@@ -21,6 +21,7 @@ import numpy as np
 INF = 1e30
 EXIT_OPTIMAL = (1, 2)
 EXIT_INFEASIBLE = -1
+EQUALITY = 5          # DAQP sense: an active, immutable row (an equality when lower = upper)
 
 
 @dataclass(frozen=True)
@@ -69,14 +70,18 @@ def condensed_cost(pred: Prediction, Q, R, S):
 
 
 class ParametricQP:
-    """min 0.5 v'Hv + f'v  s.t.  G v <= b, with H and G fixed; DAQP workspace set up once."""
+    """min 0.5 v'Hv + f'v  s.t.  G v <= b (the first ``equalities`` rows: G v = b), with H and G fixed; DAQP
+    workspace set up once."""
 
-    def __init__(self, H: np.ndarray, G: np.ndarray):
+    def __init__(self, H: np.ndarray, G: np.ndarray, equalities: int = 0):
         self.H = np.ascontiguousarray(H, dtype=float)
         self.G = np.ascontiguousarray(G, dtype=float)
         self.nv = H.shape[0]
         self._model = daqp.Model()
         self._lower = np.full(G.shape[0], -INF)
+        self._neq = int(equalities)            # the first rows hold with equality: lower = upper
+        self._sense = np.zeros(G.shape[0], dtype=np.int32)
+        self._sense[:self._neq] = EQUALITY
         self._ready = False
         self.last_exitflag = None
         self._info = None
@@ -90,13 +95,18 @@ class ParametricQP:
         bare DAQP call in ``stochmpc bench``.
         """
         self.calls += 1
+        if self._neq:
+            self._lower[:self._neq] = b[:self._neq]
         if self._ready:
-            self._model.update(f=f, bupper=b)
+            if self._neq:
+                self._model.update(f=f, bupper=b, blower=self._lower)
+            else:
+                self._model.update(f=f, bupper=b)
         else:
             if self.G.shape[0] == 0:
                 v = -np.linalg.solve(self.H, f)
                 return v, float(0.5 * v @ self.H @ v + f @ v), "optimal"
-            flag, _ = self._model.setup(self.H, f, self.G, b, self._lower, np.zeros(self.G.shape[0], dtype=np.int32))
+            flag, _ = self._model.setup(self.H, f, self.G, b, self._lower, self._sense)
             if flag < 0:
                 # DAQP can detect infeasibility already in setup; it then keeps no workspace,
                 # so the next call sets up again
@@ -119,6 +129,8 @@ class ParametricQP:
         """Never trust a solution that does not satisfy the problem's own rows (10^-6, relative above 1)."""
         excess = np.dot(self.G, v)
         excess -= b
+        if self._neq:
+            excess[:self._neq] = np.abs(excess[:self._neq])
         worst = excess.argmax()       # argmax, not max: a fraction of the reduction's fixed cost
         if excess[worst] <= 1e-6 or (excess <= 1e-6 * np.maximum(1.0, np.abs(b))).all():
             return v, fval, "optimal"

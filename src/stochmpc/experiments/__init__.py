@@ -7,13 +7,13 @@ import time
 from pathlib import Path
 
 from .._checks import InputError
-from . import building, chapter2, chapter3, chapter4, chapter5, chapter6, chapter7, chapter8, performance
+from . import building, chapter2, chapter3, chapter4, chapter5, chapter6, chapter7, chapter8, closed_loop, performance
 from .base import Context
 from .report import write_results
 
 EXPERIMENTS = {**chapter2.EXPERIMENTS, **chapter3.EXPERIMENTS, **chapter4.EXPERIMENTS, **building.EXPERIMENTS,
                **chapter5.EXPERIMENTS, **chapter6.EXPERIMENTS, **chapter7.EXPERIMENTS, **chapter8.EXPERIMENTS,
-               **performance.EXPERIMENTS}
+               **closed_loop.EXPERIMENTS, **performance.EXPERIMENTS}
 
 
 def reproduce(ids=None, *, quick: bool = False, out="out", workers=None, executor=None, progress=False) -> Path:

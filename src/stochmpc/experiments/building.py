@@ -10,10 +10,11 @@ from ..cases.building import E_AR, E_CONST, E_MA, STEPS_PER_HOUR, W_VAR
 from ..cases.runner import run_case
 from .base import Context, experiment, row, save_figure
 
-METHODS = ("nominal", "robust", "tsmpc", "avsmpc", "psmpc-fixed")
+METHODS = ("nominal", "robust", "tsmpc", "avsmpc", "psmpc-fixed", "ifsmpc", "rismpc")
 THESIS_VIOLATION = {"avsmpc": 0.16, "psmpc-fixed": 0.10}      # §4.3.5
 TITLES = {"nominal": "nominal MPC", "robust": "robust MPC (fixed-gain tube)", "tsmpc": "t-SMPC",
-          "avsmpc": "av-SMPC", "psmpc-fixed": "p-SMPC (fixed gains)"}
+          "avsmpc": "av-SMPC", "psmpc-fixed": "p-SMPC (fixed gains)", "ifsmpc": "indirect-feedback SMPC",
+          "rismpc": "recovery-initialisation SMPC"}
 FIGURE_OF = {"robust": "fig-4.12", "avsmpc": "fig-4.13", "psmpc-fixed": "fig-4.14"}
 TS_KWH = 1.0 / STEPS_PER_HOUR                                   # kW over one 20-minute step, in kWh
 

@@ -36,7 +36,7 @@ def _any_state_violation(run) -> tuple[float, tuple[float, float]]:
 def exp_table31(ctx: Context) -> dict:
     rows = []
     notes = []
-    for method in ("psmpc", "psmpc-fixed"):
+    for method in ("psmpc", "psmpc-fixed", "ifsmpc", "rismpc"):
         for px in PX_VALUES:
             run = _campaign(ctx, method, px)
             thesis = THESIS_TABLE31.get(px) if method == "psmpc" else None
@@ -52,7 +52,8 @@ def exp_table31(ctx: Context) -> dict:
             rows.append(row("infeasible steps", run.document["infeasible_steps"], None, method=method, p=px))
     text = ("Measured as the fraction of (run, step) pairs in which the position leaves the rectangle, over "
             f"{ctx.runs(100, 20)} runs of 50 steps from x0 = (4.2, -2.9, 0.4, -0.3) with Gaussian noise and Cantelli tightening, "
-            "N = 10 (x0 and N are not stated in the thesis). p^u = 0.2, epsilon = 0.2 throughout. "
+            "N = 10 (x0 and N are not stated in the thesis). p^u = 0.2, epsilon = 0.2 throughout. ifsmpc and rismpc "
+            "(beyond the thesis) run on the same draws with the same Q, R, LQ gain and Cantelli factors. "
             + " ".join(notes))
     return experiment("table-3.1", "Constraint violation in closed loop, double integrator (§3.5)", rows, [], text)
 

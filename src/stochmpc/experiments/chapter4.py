@@ -107,7 +107,7 @@ def exp_fig45(ctx: Context) -> dict:
 
 def exp_table41(ctx: Context) -> dict:
     rows = []
-    for method in ("tsmpc", "avsmpc", "psmpc-fixed", "ssmpc", "nominal", "robust"):
+    for method in ("tsmpc", "avsmpc", "psmpc-fixed", "ssmpc", "nominal", "robust", "ifsmpc", "rismpc"):
         thesis_v, thesis_t = THESIS_TABLE41.get(method, (None, None))
         run = _campaign(ctx, method)
         c = run.document["constraints"][0]
@@ -120,7 +120,8 @@ def exp_table41(ctx: Context) -> dict:
                         method=method, unit="s", statistic="median"))
     return experiment("table-4.1", "SMPC comparison, academic benchmark (§4.2.1)", rows, [],
                       "All methods run on identical noise draws (same seeds). nominal and robust are extra rows "
-                      "(the thesis compares them only on the building). Times are medians of the whole on-line "
+                      "(the thesis compares them only on the building); ifsmpc and rismpc are beyond the thesis, "
+                      "with p-SMPC's Q, R, gain and quantile tightening. Times are medians of the whole on-line "
                       "step on this machine; the thesis' are MATLAB averages.")
 
 
@@ -185,7 +186,7 @@ def _four_room_figure(ctx: Context, method: str) -> dict:
 def exp_table42(ctx: Context) -> dict:
     rows = []
     case = builtin_case("four-room")
-    for method in ("tsmpc", "avsmpc", "psmpc-fixed", "ssmpc", "nominal", "robust"):
+    for method in ("tsmpc", "avsmpc", "psmpc-fixed", "ssmpc", "nominal", "robust", "ifsmpc", "rismpc"):
         ref = next((r for r in case.reference if r.method == method), None)
         thesis_v, thesis_t = (ref.violation, ref.step_time_s) if ref else (None, None)
         try:
