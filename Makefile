@@ -12,6 +12,8 @@ $(BIN)/stochmpc: pyproject.toml
 
 $(VENV)/.test-extras: $(BIN)/stochmpc
 	$(BIN)/pip install --quiet -e '.[test]'
+	# ampyc, the reference ifsmpc/rismpc of tests/test_prs.py; without its notebook dependencies (jupyter, pyqt6)
+	$(BIN)/pip install --quiet --no-deps 'ampyc==0.0.3'
 	@touch $@
 
 demo: $(BIN)/stochmpc

@@ -128,8 +128,10 @@ def test_weather_excerpt_is_two_winter_weeks():
 def test_building_case_runs_every_preview_method_and_names_the_rest(capsys):
     case = builtin_case("building")
     assert case.system.n == 12 and case.preview.offset.shape[1] == 12
-    assert case.for_method("nominal").controller.R[0, 0] == 10 and case.controller.R[0, 0] == 100
-    for method in ("nominal", "robust", "tsmpc", "avsmpc", "psmpc-fixed"):
+    # every method on the same weights and the same fixed gain (issue 13): R = 10, K from gain_R = 0.3
+    assert case.for_method("nominal").controller.R[0, 0] == 10 and case.controller.R[0, 0] == 10
+    assert case.controller.gain_R[0, 0] == 0.3
+    for method in ("nominal", "robust", "tsmpc", "avsmpc", "psmpc-fixed", "ifsmpc", "rismpc"):
         assert main(["run", "building", "--method", method, "--runs", "1", "--steps", "4", "--workers", "1"]) == 0
     assert main(["run", "building", "--method", "psmpc", "--runs", "1", "--steps", "4"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

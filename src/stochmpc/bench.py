@@ -331,7 +331,9 @@ def run_bench(json_path=None, quick: bool = False,
              ("psmpc-fixed", "four-room", 100, 5), ("nominal", "four-room", 100, 5), ("tsmpc", "four-room", 100, 5),
              ("avsmpc", "four-room", 100, 5), ("ssmpc", "four-room", 10, 1),
              ("psmpc-fixed", "building", 72, 2), ("avsmpc", "building", 72, 2), ("nominal", "building", 72, 1),
-             ("psmpc-of-fixed", "of-double-integrator", 25, 25), ("psmpc-of", "of-double-integrator", 25, 2))
+             ("psmpc-of-fixed", "of-double-integrator", 25, 25), ("psmpc-of", "of-double-integrator", 25, 2),
+             ("ifsmpc", "academic", 20, 25), ("rismpc", "academic", 20, 25), ("ifsmpc", "double-integrator", 50, 25),
+             ("rismpc", "double-integrator", 50, 25), ("ifsmpc", "building", 72, 2), ("rismpc", "building", 72, 2))
     for method, case_name, steps, reps in (alone if "latency" in parts else ()):
         _, scenario = scenario_for(builtin_case(case_name), method)
         ours = np.concatenate([_closed_loop_times(scenario, steps, seed) for seed in range(2 if quick else reps)])

@@ -23,6 +23,7 @@ from ..design.psmpc import PSMPCDesign, design_psmpc
 from ..design.robust import design_robust
 from ..design.scenario import design_scenario
 from ..design.tube import design_avsmpc, design_tsmpc
+from ..model import lqr_gain
 
 
 @dataclass(frozen=True)
@@ -75,7 +76,7 @@ def _design_from_case(case, variant: str) -> PSMPCDesign:
         return design_psmpc(case.system, case.noise, list(case.constraints), c.Q, c.R, c.horizon,
                             variant=variant, tightening=c.tightening, epsilon=c.epsilon,
                             terminal_noise_scale=c.terminal_noise_scale, terminal_inputs=c.terminal_inputs,
-                            terminal_set=c.terminal_set)
+                            terminal_set=c.terminal_set, K=_gain_from_R(case, c))
     except InputError as err:
         raise _as_case_error(case, err) from None
 
@@ -87,6 +88,18 @@ def _as_case_error(case, err: InputError) -> InputError:
         i = int(where[len("constraints["):where.index("]")])
         where = f"constraints[{case.constraint_source[i]}]{where[where.index(']') + 1:]}"
     return InputError(_FIELDS.get(where, where), err.what)
+
+
+def _gain_from_R(case, c):
+    """K_bar from controller.gain_R (the LQ gain of (A, B, Q, gain_R)), the same key the tube methods read; None:
+    the design's default, the LQ gain of the cost's R."""
+    if c.gain_R is None:
+        return None
+    try:
+        K, _ = lqr_gain(case.system.A, case.system.B, c.Q, c.gain_R)
+    except (np.linalg.LinAlgError, ValueError):
+        raise InputError("controller.gain_R", "the LQ problem for K_bar has no stabilising solution") from None
+    return K
 
 
 SPARSE_FROM = 1000  # N * m from which "auto" takes the sparse QP (measured crossover ~1300 at n = 4, m = 1)

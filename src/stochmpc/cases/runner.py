@@ -150,12 +150,42 @@ def run_case(case: Case, method: str | None = None, *, runs: int | None = None, 
             else:
                 row["agents"] = [net.names[j] for j in members[k]]
                 k += 1
+    elif case.building is not None:
+        doc["building"] = building_fields(case, result)
     elif case.network is not None:
         extra, agent_of = network_fields(case, result, design, family, design_s)
         doc.update(extra)
         for row, name in zip(doc["constraints"], agent_of):
             row["agent"] = name
     return CaseRun(case, method, design, result, doc)
+
+
+def building_fields(case: Case, result: MonteCarloResult) -> dict:
+    """Heating energy (kWh) and comfort violation (frequency and kelvin-hours) per run, with 95 % intervals over
+    the independent runs (a building engineer's two numbers)."""
+    info = case.building
+    hours = info["step_hours"]
+    comfort = info["comfort_rows"]
+    energy = result.input_abs_sum * hours                       # kW over each step, all zones: kWh per run
+    kh = result.excess[:, comfort].sum(axis=1) * hours if result.excess is not None else np.full(result.runs, np.nan)
+    rows = result.constraint_rows()
+    counted = sum(rows[i]["counted"] for i in comfort)
+    violated = sum(rows[i]["violations"] for i in comfort)
+    # a zone violates its band at a step when either of its two rows does; the rows cannot both be violated
+    freq = violated / (counted / 2) if counted else float("nan")
+    return {"heating_energy_kwh": _mean_ci(energy), "comfort_violation_kelvin_hours": _mean_ci(kh),
+            "comfort_violation_frequency": freq, "step_hours": hours, "days": result.scenario.steps * hours / 24,
+            "energy_note": "sum over zones and steps of |u| (kW) times the step length; u < 0 (cooling) counts too"}
+
+
+def _mean_ci(v: np.ndarray) -> dict:
+    v = np.asarray(v, dtype=float)
+    n = v.size
+    mean = float(v.mean())
+    from scipy.stats import t as student
+
+    half = float(student.ppf(0.975, n - 1) * v.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+    return {"mean": mean, "ci95": [mean - half, mean + half], "runs": int(n)}
 
 
 def network_fields(case: Case, result: MonteCarloResult, design, family: str, design_s: float) -> dict:

@@ -80,7 +80,7 @@ class ControllerSpec:
     reset_policy: str = "cost"            # p-SMPC: S1 vs S2 by cost (§3.2.4) or S1 whenever feasible
     qp_formulation: str = "auto"          # psmpc-fixed: condensed dense QP (DAQP) or sparse (PIQP); auto by size
     explicit_regions: bool = True         # psmpc-fixed (dense), tsmpc: answer from the last critical region when valid
-    gain_R: np.ndarray | None = None      # tube methods: R of the LQ problem giving the tube gain K (default R)
+    gain_R: np.ndarray | None = None      # R of the LQ problem giving the fixed gain K (tubes, p-SMPC, ifsmpc, rismpc)
     gain: str = "auto"                    # dpsmpc: decentralised K by LMI, local LQ, or LQ when it satisfies all assumptions
     variance_weights: str = "auto"        # dpsmpc: weights of the bound (6.13): Lemma 5's uniform count or proportional
     nominal_set_scale: float | None = None   # dpsmpc: theta of X_hat_0 = theta s (§6.3 trade-off); None: automatic
@@ -134,6 +134,7 @@ class Case:
     network: object = None            # network cases: a cases.network.NetworkSpec (the collective case is the rest)
     constraint_agent: tuple = ()      # network cases: the agent index of every scalar constraint
     tracking: object = None           # tracking cases (Chapter 7): a cases.tracking.TrackingSpec
+    building: dict | None = None      # [building] cases: step length (h) and the comfort rows, for kWh and K h
 
     def for_method(self, method: str) -> Case:
         """The case as ``method`` sees it: its ``[controller.overrides.<method>]`` applied."""
@@ -396,7 +397,10 @@ def _expand_building(data: dict):
     sim.setdefault("x0", b.x0.tolist())
     sim.setdefault("steps", int(round(float(t.get("days", 7.0)) * 72)))
     out["simulation"] = sim
-    return out, Preview(b.offset, np.column_stack(deltas))
+    from .building import STEPS_PER_HOUR
+
+    info = {"step_hours": 1.0 / STEPS_PER_HOUR, "comfort_rows": list(range(6)), "input_rows": list(range(6, 12))}
+    return out, Preview(b.offset, np.column_stack(deltas)), info
 
 
 def case_from_dict(data: dict, default_name: str = "case") -> Case:
@@ -406,9 +410,9 @@ def case_from_dict(data: dict, default_name: str = "case") -> Case:
         return _network_case(data, default_name)
     if "tracking" in data or "robots" in data:
         return _tracking_case(data, default_name)
-    preview = None
+    preview = building_info = None
     if "building" in data:
-        data, preview = _expand_building(data)
+        data, preview, building_info = _expand_building(data)
     system = _parse_system(_table(data, "system"))
     if not system.is_stabilisable():
         raise InputError("system.B", "(A, B) is not stabilisable: an unstable mode is not reachable from the input")
@@ -434,7 +438,7 @@ def case_from_dict(data: dict, default_name: str = "case") -> Case:
     return Case(name=name, description=str(data.get("description", "")), section=str(data.get("section", "")),
                 system=system, noise=noise, constraints=constraints, constraint_source=source,
                 controller=controller, simulation=simulation, measurement_noise=mnoise, raw=data,
-                reference=reference, preview=preview, method_controllers=overrides)
+                reference=reference, preview=preview, method_controllers=overrides, building=building_info)
 
 
 CENTRAL_LIMIT = 512   # collective states up to which a network case also carries the centralised problem

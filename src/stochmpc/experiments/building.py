@@ -5,6 +5,7 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
+from .._checks import InputError
 from ..cases import builtin_case
 from ..cases.building import E_AR, E_CONST, E_MA, STEPS_PER_HOUR, W_VAR
 from ..cases.runner import run_case
@@ -16,7 +17,6 @@ TITLES = {"nominal": "nominal MPC", "robust": "robust MPC (fixed-gain tube)", "t
           "avsmpc": "av-SMPC", "psmpc-fixed": "p-SMPC (fixed gains)", "ifsmpc": "indirect-feedback SMPC",
           "rismpc": "recovery-initialisation SMPC"}
 FIGURE_OF = {"robust": "fig-4.12", "avsmpc": "fig-4.13", "psmpc-fixed": "fig-4.14"}
-TS_KWH = 1.0 / STEPS_PER_HOUR                                   # kW over one 20-minute step, in kWh
 
 
 def _campaign(ctx: Context, method: str, case=None, key=None):
@@ -37,9 +37,13 @@ def _comfort_violation(run) -> float:
 
 
 def _energy_kwh(run) -> float:
-    """Mean heating energy per run: sum of the three zones' powers over the steps."""
-    U = np.array([r.u for r in run.result.records if r.u is not None])
-    return float(U.sum(axis=(1, 2)).mean() * TS_KWH)
+    """Mean heating energy per run (kWh): sum over zones and steps of |u| times the step length."""
+    return run.document["building"]["heating_energy_kwh"]["mean"]
+
+
+def _kelvin_hours(run) -> float:
+    """Mean comfort violation per run (K h): how far the zones lie outside their bands, times the step length."""
+    return run.document["building"]["comfort_violation_kelvin_hours"]["mean"]
 
 
 def exp_fig411(ctx: Context) -> dict:
@@ -86,7 +90,8 @@ def _zones_figure(ctx: Context, method: str, name: str) -> dict:
     save_figure(fig, ctx.out / f"{name}.png")
     rows = [row("comfort violation frequency", _comfort_violation(run), THESIS_VIOLATION.get(method), method=method,
                 runs=run.result.runs),
-            row("heating energy per run (kWh)", _energy_kwh(run), None, method=method)]
+            row("heating energy per run (kWh)", _energy_kwh(run), None, method=method, unit="kWh"),
+            row("comfort violation per run (K h)", _kelvin_hours(run), None, method=method, unit="K h")]
     return experiment(name, f"Building (§4.3): zone temperatures with {TITLES[method]}", rows, [f"{name}.png"], "")
 
 
@@ -97,7 +102,10 @@ def exp_building(ctx: Context) -> dict:
         d = run.document
         rows.append(row("comfort violation frequency", _comfort_violation(run), THESIS_VIOLATION.get(method),
                         method=method, runs=run.result.runs, steps=run.result.scenario.steps))
-        rows.append(row("heating energy per run (kWh)", _energy_kwh(run), None, method=method))
+        rows.append(row("heating energy per run (kWh)", _energy_kwh(run), None, method=method, unit="kWh",
+                        ci=d["building"]["heating_energy_kwh"]["ci95"]))
+        rows.append(row("comfort violation per run (K h)", _kelvin_hours(run), None, method=method, unit="K h",
+                        ci=d["building"]["comfort_violation_kelvin_hours"]["ci95"]))
         rows.append(row("computation time per step", d["step_time_ms"]["median"] / 1e3, None, method=method,
                         unit="s", statistic="median"))
         rows.append(row("softened or infeasible steps", (d["softened_steps"] or 0) + d["infeasible_steps"], None,
@@ -106,12 +114,115 @@ def exp_building(ctx: Context) -> dict:
                           key=("building", "psmpc-fixed", "cost"))
     rows.append(row("comfort violation frequency", _comfort_violation(cost_rule), None, method="psmpc-fixed",
                     variant="reset_policy = cost (§3.2.4)"))
+    rows.append(row("comfort violation per run (K h)", _kelvin_hours(cost_rule), None, method="psmpc-fixed",
+                    variant="reset_policy = cost (§3.2.4)", unit="K h"))
+    # the thesis' own weights: R = 100 for the stochastic methods, 10 for nominal and robust (§4.3.3-§4.3.5)
+    split = builtin_case("building").with_controller(R=100.0 * np.eye(3))
+    for method in ("psmpc-fixed", "ifsmpc", "tsmpc", "avsmpc"):
+        run = _campaign(ctx, method, split, key=("building", method, "R100"))
+        rows.append(row("comfort violation frequency", _comfort_violation(run), THESIS_VIOLATION.get(method),
+                        method=method, variant="thesis weights: R = 100 (nominal, robust: R = 10)"))
+        rows.append(row("heating energy per run (kWh)", _energy_kwh(run), None, method=method, unit="kWh",
+                        variant="thesis weights: R = 100 (nominal, robust: R = 10)"))
+        rows.append(row("comfort violation per run (K h)", _kelvin_hours(run), None, method=method, unit="K h",
+                        variant="thesis weights: R = 100 (nominal, robust: R = 10)"))
     return experiment("building", "Building (§4.3): violation frequency and energy per method", rows, [],
-                      "p^x = 0.2 per comfort bound; every method on the same weather and forecast-error draws. "
-                      "Robust, t-SMPC and av-SMPC assume |w| <= 2 C. The thesis reports 0.16 (av-SMPC) and 0.10 "
-                      "(p-SMPC) on its OpenBuild model of a Lausanne building; ours is an RC model of our own.")
+                      "p^x = 0.2 per comfort bound; every method on the same weather and forecast-error draws, with "
+                      "the same Q = C'C, R = 10 I and fixed gain K (LQ of gain_R = 0.3 I), unless a row names the "
+                      "thesis' weights. Robust, t-SMPC and av-SMPC assume |w| <= 2 C. The thesis reports 0.16 (av-SMPC) "
+                      "and 0.10 (p-SMPC) on its OpenBuild model of a Lausanne building; ours is an RC model of our own. "
+                      "Energy: the sum over zones and 20-minute steps of |u| (kW) times the step; comfort in K h: how "
+                      "far the zones lie outside their bands, times the step length.")
 
 
 EXPERIMENTS = {"fig-4.11": exp_fig411, "building": exp_building,
                **{name: (lambda m, n: (lambda ctx: _zones_figure(ctx, m, n)))(method, name)
                   for method, name in FIGURE_OF.items()}}
+
+
+# ------------------------------------------------------------------------------------- the trade-off front
+TRADEOFF_P = (0.05, 0.1, 0.2, 0.3, 0.4)             # p^x of every comfort bound: the stochastic methods' knob
+TRADEOFF_WMAX = (0.5, 1.0, 1.5, 2.0, 3.0)           # |w| <= w_max: robust MPC's knob (C)
+TRADEOFF_METHODS = ("psmpc-fixed", "ifsmpc", "tsmpc", "avsmpc", "robust", "nominal")
+TRADEOFF_DAYS = 12.9                                # + the 24 h horizon: all 14 days of the weather excerpt
+
+
+def _tradeoff_case(days: float):
+    from ..cases import builtin_table, case_from_dict
+
+    table = builtin_table("building")
+    table["building"] = {**table["building"], "days": days}
+    table.get("controller", {}).pop("overrides", None)
+    return case_from_dict(table, default_name="building")
+
+
+def _knobs(method: str, quick: bool):
+    if method == "nominal":
+        return [None]
+    values = TRADEOFF_WMAX if method == "robust" else TRADEOFF_P
+    return [values[1], values[2], values[4]] if quick else list(values)
+
+
+def _point(ctx: Context, case, method: str, knob):
+    c = case.with_controller(disturbance_bound=knob) if method == "robust" else (
+        case if knob is None else case.with_risk("output", knob))
+    run = run_case(c, method, runs=ctx.runs(10, 2), workers=ctx.workers, executor=ctx.executor, progress=ctx.progress)
+    return run.document
+
+
+def exp_building_tradeoff(ctx: Context) -> dict:
+    """Heating energy against comfort violation (kelvin-hours) for every method as its own knob sweeps: p^x for the
+    stochastic methods, the assumed disturbance bound for robust MPC; every method with the same Q, R and gain K."""
+    days = 3.0 if ctx.quick else TRADEOFF_DAYS
+    case = _tradeoff_case(days)
+    rows, fronts = [], {}
+    for method in TRADEOFF_METHODS:
+        pts = []
+        for knob in _knobs(method, ctx.quick):
+            knob_key = {"w_max": knob} if method == "robust" else ({"p": knob} if knob is not None else {})
+            try:
+                d = _point(ctx, case, method, knob)
+            except InputError as err:       # a knob value the method has no design or start for: a finding
+                rows.append(row("heating energy per run (kWh)", None, None, method=method,
+                                status=" ".join(str(err).split())[:160], **knob_key))
+                continue
+            b = d["building"]
+            e, kh = b["heating_energy_kwh"], b["comfort_violation_kelvin_hours"]
+            rows.append(row("heating energy per run (kWh)", e["mean"], None, method=method, ci=e["ci95"], unit="kWh",
+                            runs=e["runs"], **knob_key))
+            rows.append(row("comfort violation per run (K h)", kh["mean"], None, method=method, ci=kh["ci95"], unit="K h",
+                            **knob_key))
+            rows.append(row("comfort violation frequency", b["comfort_violation_frequency"], None, method=method,
+                            **knob_key))
+            rows.append(row("fallback or infeasible steps", d["fallback_steps"] + d["infeasible_steps"], None,
+                            method=method, **knob_key))
+            pts.append((e["mean"], kh["mean"], knob))
+        fronts[method] = pts
+    fig, ax = plt.subplots(figsize=(8, 5.5))
+    for i, (method, pts) in enumerate(fronts.items()):
+        xs, ys = [p[0] for p in pts], [p[1] for p in pts]
+        ax.plot(xs, ys, "o-" if len(pts) > 1 else "s", color=f"C{i}", label=TITLES.get(method, method))
+        for x_, y_, k in pts:
+            if k is not None:
+                ax.annotate(f"{'w' if method == 'robust' else 'p'}={k:g}", (x_, y_), fontsize=7,
+                            textcoords="offset points", xytext=(4, 3), color=f"C{i}")
+    ax.set_xlabel(f"heating energy per run (kWh, {days:g} days)")
+    ax.set_ylabel("comfort violation per run (K h)")
+    ax.set_yscale("symlog", linthresh=1.0)
+    ax.set_title("Building: energy against comfort, same Q, R and gain for every method")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    save_figure(fig, ctx.out / "building-tradeoff.png")
+    c = case.controller
+    notes = (f"{ctx.runs(10, 2)} runs per point over {days:g} days of the December weather (with the 24 h horizon "
+             "the forecasts reach the end of the 14-day excerpt); identical weather and forecast-error draws for every "
+             f"point. Every method: Q = C'C, R = {float(c.R[0, 0]):g} I, fixed gain K = LQ(A, B, Q, gain_R = "
+             f"{float(c.gain_R[0, 0]) if c.gain_R is not None else float(c.R[0, 0]):g} I); p-SMPC uses reset_policy = "
+             f"{c.reset_policy}. The stochastic methods sweep p^x, robust MPC its assumed |w| <= w_max (t-SMPC and "
+             "av-SMPC keep w_max = 2). Energy is the sum of |u| (kW) over zones and 20-minute steps; K h is the sum "
+             "over zones and steps of how far a zone lies outside its band, times the step length.")
+    return experiment("building-tradeoff", "Building: the energy-comfort trade-off of every method (beyond §4.3)",
+                      rows, ["building-tradeoff.png"], notes)
+
+
+EXPERIMENTS["building-tradeoff"] = exp_building_tradeoff

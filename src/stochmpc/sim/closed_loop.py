@@ -62,6 +62,7 @@ class RunRecord:
     agent_step_times: np.ndarray | None = None   # networks: every agent's step, (steps * M,) seconds
     messages: int = 0                            # networks: messages routed
     message_floats: int = 0                      # networks: numbers they carried
+    excess: np.ndarray | None = None             # (n_constraints,): sum over counted steps of max(0, a'v - b_t)
 
 
 def noise_sequence(noise: NoiseModel, seed: np.random.SeedSequence, steps: int) -> np.ndarray:
@@ -133,10 +134,15 @@ def simulate(scenario: Scenario, seed: np.random.SeedSequence, keep_trajectory: 
             x[t + 1] += sc.preview.offset[min(t, sc.preview.length - 1)]
     delta = (sc.preview.deltas(0, sc.steps).T if sc.preview is not None
              else np.zeros((len(sc.constraints), sc.steps)))
-    viol = np.array([c.value(x[:-1], u, sc.system) > c.b + delta[i] + VIOLATION_TOL * max(1.0, abs(c.b))
+    over = np.array([c.value(x[:-1], u, sc.system) - c.b - delta[i]
                      for i, c in enumerate(sc.constraints)]).reshape(len(sc.constraints), sc.steps)
+    viol = over > VIOLATION_TOL * np.maximum(1.0, np.abs([c.b for c in sc.constraints]))[:, None]
+    # how far the violations went (e.g. kelvin-steps below a comfort bound), from the first counted step
+    first = np.array([0 if c.kind == "input" else sc.constraints_from for c in sc.constraints], dtype=int)
+    counted = np.arange(sc.steps)[None, :] >= first[:, None]
+    excess = np.where(counted, np.maximum(over, 0.0), 0.0).sum(axis=1)
     cost = float(np.einsum("ti,ij,tj->", x[:-1], sc.Q, x[:-1]) + np.einsum("ti,ij,tj->", u, sc.R, u))
     half = sc.steps // 2
     mss = float(np.mean(np.sum(x[half:sc.steps] ** 2, axis=1))) if sc.steps else float("nan")
     return RunRecord(viol, counts, times, cost, float(np.abs(u).sum()), mss,
-                     x if keep_trajectory else None, u if keep_trajectory else None)
+                     x if keep_trajectory else None, u if keep_trajectory else None, excess=excess)

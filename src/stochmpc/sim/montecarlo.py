@@ -58,6 +58,7 @@ class BatchSummary:
     messages: int = 0
     message_floats: int = 0
     extras: list = field(default_factory=list)  # [(run index, small dict)]: per-run findings (collisions, goals)
+    excess: np.ndarray | None = None            # (runs in batch, n_constraints): how far violations went
 
 
 def _summarise(indices, records: list[RunRecord], keep: list[bool], joint_rows: np.ndarray) -> BatchSummary:
@@ -83,7 +84,8 @@ def _summarise(indices, records: list[RunRecord], keep: list[bool], joint_rows: 
                          else np.bincount(np.searchsorted(TIME_BINS, agent_times), minlength=len(TIME_BINS) + 1)),
         agent_time_max=float(agent_times.max()) if agent_times is not None and agent_times.size else 0.0,
         messages=int(sum(r.messages for r in records)), message_floats=int(sum(r.message_floats for r in records)),
-        extras=[(int(i), _small(r.extras)) for i, r in zip(indices, records) if getattr(r, "extras", None) is not None])
+        extras=[(int(i), _small(r.extras)) for i, r in zip(indices, records) if getattr(r, "extras", None) is not None],
+        excess=(np.array([r.excess for r in records]) if all(r.excess is not None for r in records) else None))
 
 
 def _small(extras: dict) -> dict:
@@ -127,6 +129,7 @@ class MonteCarloResult:
     messages: int = 0
     message_floats: int = 0
     extras: list = field(default_factory=list)    # per run (by index): the scenario's findings, if any
+    excess: np.ndarray | None = None              # (runs, n_constraints): sum of max(0, a'v - b_t) per run
 
     @classmethod
     def empty(cls, scenario: Scenario, seed: int, runs: int) -> MonteCarloResult:
@@ -158,6 +161,10 @@ class MonteCarloResult:
             self.agent_time_max = max(self.agent_time_max, b.agent_time_max)
         self.messages += b.messages
         self.message_floats += b.message_floats
+        if b.excess is not None:
+            if self.excess is None:
+                self.excess = np.zeros((self.runs, b.excess.shape[1]))
+            self.excess[b.indices] = b.excess
         if b.extras:
             if len(self.extras) < self.runs:
                 self.extras.extend([None] * (self.runs - len(self.extras)))
@@ -174,7 +181,9 @@ class MonteCarloResult:
             lo, hi = clopper_pearson(k, n)
             rows.append({"name": c.name, "kind": c.kind, "p": c.p, "violation_rate": rate,
                          "violation_ci95": [lo, hi], "violations": k, "counted": n,
-                         "violation_rate_by_step": (self.violation_counts[i] / self.runs).tolist()})
+                         "violation_rate_by_step": (self.violation_counts[i] / self.runs).tolist(),
+                         "violation_magnitude_mean": (float(self.excess[:, i].mean()) if self.excess is not None
+                                                      else None)})
         return rows
 
     def joint_violation(self) -> tuple[int, int]:
