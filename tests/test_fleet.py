@@ -204,3 +204,89 @@ def test_optimised_gains_solve_the_sdp_and_keep_the_pair_apart():
     with pytest.raises(InputError, match="controller.gains"):
         t["controller"]["gains"] = "best"
         case_from_dict(t)
+
+
+# ----------------------------------------------------------------------------- the general case (§8.1-8.2)
+def test_platoon_rows_hold_per_step_at_their_risk_and_never_fall_back():
+    """Linear coupling chance constraints (8.3c) under the split (8.7a)/(8.20): the followers queue behind the
+    spacing rows, which bind at p = 0.1; no step's violation frequency over independent runs is significantly above p
+    (Clopper-Pearson, Bonferroni over the steps), and no agent ever needs its shifted plan."""
+    case = builtin_case("platoon-4")
+    R = 200
+    run = run_case(case, "dpsmpc-tracking", runs=R, workers=2, keep_trajectories=R)
+    d = run.document
+    assert d["fallback_steps"] == 0 and d["infeasible_steps"] == 0
+    coupling = [i for i, c in enumerate(run.result.scenario.constraints) if c.kind == "coupling"]
+    steps = run.result.scenario.steps
+    for i in coupling:
+        counts = run.result.violation_counts[i]
+        lows = [clopper_pearson(int(k), R, 1 - 0.05 / steps)[0] for k in counts]
+        assert max(lows) < 0.1
+        assert counts[-40:].sum() > 0                       # the rows bind: violations do happen at the end
+    X = np.array([r.x for r in run.result.records])        # (runs, steps + 1, 8)
+    gaps = X[:, -40:, 0:6:2] - X[:, -40:, 2:8:2]
+    assert np.all(np.abs(gaps.mean(axis=(0, 1)) - 5.0) < 0.3)   # queued at the spacing the rows allow
+    assert d["goal_reached"]["v1"] == 1.0 and d["goal_reached"]["v4"] == 0.0
+
+
+def test_platoon_messages_go_to_constraint_neighbours_only():
+    from stochmpc.control.distributed import Message
+
+    design, sc = scenario_for(builtin_case("platoon-4"), "dpsmpc-tracking")
+    agents = [f() for f in sc.agent_factories]
+    N = design.agents[0].N
+    outs = [a.initial_outbox() for a in agents]
+    assert [sorted(m.receiver for m in o) for o in outs] == [[1], [0, 2], [1, 3], [2]]
+    assert [len(m.values) for m in outs[1]] == [2 * (2 * N + 4)] * 2          # v2 shares two rows with each
+    v1 = agents[0]
+    stray = Message(2, 0, -1, -1, outs[2][0].values)
+    with pytest.raises(InputError, match="shares no coupling constraint"):
+        v1.step(sc.x0[:2], [stray])
+
+
+def test_a_non_neighbours_state_does_not_change_an_agents_step():
+    """v1's input depends on its own state and v2's messages only: perturbing v3 (no shared row) changes nothing."""
+    design, sc = scenario_for(builtin_case("platoon-4"), "dpsmpc-tracking")
+    x = sc.network.split(sc.x0)
+
+    def first_input(shift):
+        agents = [f() for f in sc.agent_factories]
+        xs = [xi.copy() for xi in x]
+        xs[2] = xs[2] + shift
+        outs = [a.initial_outbox() for a in agents]
+        inbox = [m for o in outs for m in o if m.receiver == 0]
+        return agents[0].step(xs[0], inbox)[0]
+
+    np.testing.assert_array_equal(first_input(0.0), first_input(np.array([0.3, 0.1])))
+
+
+@pytest.mark.parametrize("edit, field, message", [
+    (lambda t: t["tracking"]["constraints"][0].pop("p"), "tracking.constraints[0].p", "allowed violation"),
+    (lambda t: (t["tracking"]["agents"][0].update(E=[[0.0], [0.1]]),
+                t["tracking"]["agents"][1].update(Cz=[[1.0, 0.0]], Dz=[[0.0]]),
+                t["tracking"].__setitem__("couplings", [{"to": "v1", "from": "v2", "L": [[0.1]]}])),
+     "tracking.couplings", "independent dynamics"),
+    (lambda t: t["tracking"]["constraints"][1].__setitem__("p", 1.2), "tracking.constraints[1].p", ""),
+    (lambda t: t["tracking"].__setitem__("noise", [0.1]), "tracking.noise", ""),
+])
+def test_bad_general_case_input_names_the_field(edit, field, message):
+    t = builtin_table("platoon-4")
+    edit(t)
+    with pytest.raises(InputError) as err:
+        scenario_for(case_from_dict(t), "dpsmpc-tracking")
+    assert err.value.where == field and message in err.value.what
+
+
+def test_dpc_refuses_a_noisy_tracking_case_and_the_design_round_trips(tmp_path):
+    with pytest.raises(InputError, match="use dpsmpc-tracking"):
+        scenario_for(builtin_case("platoon-4"), "dpc")
+    design, _ = scenario_for(builtin_case("platoon-4"), "dpsmpc-tracking")
+    path = tmp_path / "d.json"
+    design.save(path)
+    from stochmpc.design.stochastic_tracking import SDPCDesign
+
+    back = SDPCDesign.load(path)
+    for a, b in zip(design.agents, back.agents):
+        np.testing.assert_array_equal(a.coupling_rows, b.coupling_rows)
+        np.testing.assert_array_equal(a.coupling_neighbours, b.coupling_neighbours)
+        assert b.faces.shape == (0, 2)

@@ -349,6 +349,7 @@ class CouplingConstraint:
     H: dict          # agent name -> row H_h^[j] (p_j,)
     l: float
     name: str = ""
+    p: float = 0.0   # Chapter 8: the allowed violation probability p_l^c of (8.3c) (0: a hard constraint, Ch. 7)
 
 
 @dataclass(frozen=True, eq=False)

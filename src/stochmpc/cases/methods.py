@@ -254,6 +254,9 @@ def _build_dpc(case):
     if case.tracking is None:
         raise InputError("method", "dpc tracks set-points of a network: it needs a [tracking] or [robots] case")
     spec = case.tracking
+    if spec.stochastic is not None:
+        raise InputError("method", "dpc is robust against the couplings only; this case has noise (tracking.noise): "
+                         "use dpsmpc-tracking")
     # the Chapter 8 keys (gains, lam) are not the Chapter 7 design's
     design = design_dpc(spec.network, **{k: v for k, v in spec.design.items() if k not in ("gains", "lam")})
     y0 = spec.y0
@@ -275,8 +278,11 @@ def _build_dpsmpc_tracking(case):
     from ..design.stochastic_tracking import design_dpsmpc_tracking
 
     spec = case.tracking
+    if spec is not None and spec.fleet is None and spec.stochastic is not None:
+        return _build_sdpc_network(case)
     if spec is None or spec.fleet is None:
-        raise InputError("method", "dpsmpc-tracking controls a fleet of robots: it needs a [robots] case")
+        raise InputError("method", "dpsmpc-tracking needs a [robots] case, or a [tracking] case with noise "
+                         "(tracking.noise) and the p of every coupling constraint")
     fo, c = spec.fleet, case.controller
     rows = np.vstack([np.eye(2), -np.eye(2)])
     robots = []
@@ -297,6 +303,24 @@ def _build_dpsmpc_tracking(case):
     else:
         factories = tuple(partial(SDPCAgent, a, x0[i], spec.setpoints[i]) for i, a in enumerate(design.agents))
     return design, factories
+
+
+def _build_sdpc_network(case):
+    """Chapter 8, general case (§8.1-8.2): independent subsystems with linear coupling chance constraints (8.3c)."""
+    from ..control.stochastic_tracking import SDPCCouplingAgent
+    from ..design.stochastic_tracking import design_sdpc_network
+
+    spec, c = case.tracking, case.controller
+    if spec.design.get("gains", "fixed") == "optimised":
+        raise InputError("controller.gains", "the general coupling case runs with fixed gains (8.48) only")
+    st, o = spec.stochastic, spec.design
+    net = spec.network
+    design = design_sdpc_network(net, st["W"], N=c.horizon, Q=list(o["Q"]), R=list(o["R"]), T=o.get("T", 100.0),
+                                 tightening=c.tightening, lam=o.get("lam", 0.99), p_state=st["p_state"],
+                                 p_input=st["p_input"], p_coupling=[k.p for k in net.constraints],
+                                 terminal_noise_scale=c.terminal_noise_scale)
+    x0 = net.split(spec.x0)
+    return design, tuple(partial(SDPCCouplingAgent, a, x0[i], spec.setpoints[i]) for i, a in enumerate(design.agents))
 
 
 METHODS: dict[str, Method] = {

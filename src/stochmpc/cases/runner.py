@@ -36,6 +36,8 @@ def scenario_for(case: Case, method: str, steps: int | None = None, actors=None)
         raise InputError("--method", f"{method} does not run on case {case.name!r}: tracking cases ([tracking], "
                          "[robots]) are run by dpc or dpsmpc-tracking, and those run only on them")
     if m.family == "fleet":
+        if case.tracking.fleet is None:
+            return tracking_scenario(case, m, steps, actors)          # the general case of §8.1-8.2
         return fleet_scenario(case, m, steps, actors)
     if m.family == "tracking":
         if case.tracking.fleet is not None and np.any(case.tracking.fleet["W"]):
@@ -82,10 +84,16 @@ def tracking_scenario(case: Case, m, steps: int, actors=None):
 
     design, factories = m.build(case)
     spec = case.tracking
-    nearest = tuple(tuple((k, a.nearest_feasible(y)) for k, y in sps) for a, sps in zip(design.agents, spec.setpoints))
+    st = spec.stochastic
+    if st is None:
+        nearest = tuple(tuple((k, a.nearest_feasible(y)) for k, y in sps)
+                        for a, sps in zip(design.agents, spec.setpoints))
+    else:
+        nearest = tuple(spec.setpoints)         # Chapter 8: the goals themselves (no Y_i sets)
     sc = TrackingScenario(spec.network, factories, spec.x0, steps, spec.setpoints, nearest, spec.plant, spec.tau,
                           spec.substeps, spec.heading0, spec.v_min, spec.goal_tolerance, spec.deadlock_window,
-                          spec.deadlock_motion, case.simulation.constraints_from, actors, spec.area)
+                          spec.deadlock_motion, case.simulation.constraints_from, actors, spec.area,
+                          tuple(st["W"]) if st else (), (st["p_state"], st["p_input"]) if st else (0.0, 0.0))
     return design, sc
 
 
@@ -131,7 +139,7 @@ def run_case(case: Case, method: str | None = None, *, runs: int | None = None, 
                          keep_trajectories=keep_trajectories)
     family = get_method(method).family
     doc = result.document(case.name, method, strategies=family in ("psmpc", "network", "fleet"), softened=family == "nominal")
-    if case.tracking is not None and family == "fleet":
+    if case.tracking is not None and family == "fleet" and case.tracking.fleet is not None:
         doc.update(fleet_fields(result, design, design_s))
         for row, c in zip(doc["constraints"], scenario.constraints):
             if c.agent is not None:
@@ -140,7 +148,8 @@ def run_case(case: Case, method: str | None = None, *, runs: int | None = None, 
             row["agents"] = [scenario.names[i], scenario.names[j]]
     elif case.tracking is not None:
         doc.update(tracking_fields(case, result, design, design_s))
-        doc["strategy_counts"] = None
+        if family == "tracking":
+            doc["strategy_counts"] = None          # dpc has one initialisation
         net = case.tracking.network
         members = [sorted(r) for r, _, _ in net.coupling_constraints] + [list(p) for p in net.collision_pairs]
         k = 0
@@ -254,6 +263,9 @@ def tracking_fields(case: Case, result: MonteCarloResult, design, design_s: floa
     out["setpoints"] = [{"agent": names[i], "from_step": k, "setpoint": list(y),
                          "nearest_feasible": np.asarray(f).tolist()}
                         for i, (sps, near) in enumerate(zip(sc.setpoints, sc.nearest)) for (k, y), (_, f) in zip(sps, near)]
+    if not hasattr(design, "gain"):             # Chapter 8 (general case): the fixed-gain design
+        out["design"] = {"trace_Xbar": design.trace_Xbar}
+        return out
     out["design"] = {"gain": design.gain, "rho_A_BK": design.rho_F, "rho_F_ii_max": design.rho_F_local,
                      "rho_F_chi": design.rho_chi, "Z_share_of_coupling_error": design.small_gain,
                      "Y": {a.name: [a.y_lower.tolist(), a.y_upper.tolist()] for a in design.agents},

@@ -10,11 +10,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .._checks import InputError, as_int, as_scalar
+from .._checks import InputError, as_int, as_scalar, check_probability
 from ..network import CollisionPair, CouplingConstraint, InteractionNetwork, OutputCoupling, TrackingSubsystem
 
-TRACKING_KEYS = {"tau", "goal_tolerance", "deadlock_window_s", "deadlock_motion", "agents", "couplings", "constraints"}
-AGENT_KEYS = {"name", "A", "B", "C", "Cz", "Dz", "E", "x_lower", "x_upper", "u_lower", "u_upper", "x0", "setpoints"}
+TRACKING_KEYS = {"tau", "goal_tolerance", "deadlock_window_s", "deadlock_motion", "agents", "couplings", "constraints",
+                 "noise", "p_state", "p_input"}
+AGENT_KEYS = {"name", "A", "B", "C", "Cz", "Dz", "E", "x_lower", "x_upper", "u_lower", "u_upper", "x0", "setpoints",
+              "W"}
 ROBOT_KEYS = {"area", "tau", "radius", "v_max", "a_max", "substeps", "v_min", "goal_tolerance", "deadlock_window_s",
               "deadlock_motion", "fleet", "pair_rotation", "plant", "noise", "u_max", "p_input", "p_pair", "faces",
               "comm_range", "message_loss", "obstacles", "p_obstacle", "circle", "point", "margin"}
@@ -41,6 +43,7 @@ class TrackingSpec:
     design: dict = field(default_factory=dict)
     area: tuple | None = None
     fleet: dict | None = None         # robots: the Chapter 8 options (noise, chance levels, obstacles, radio)
+    stochastic: dict | None = None    # [tracking] under noise (Chapter 8, §8.1-8.2): W per agent, p_state, p_input
 
     @property
     def y0(self) -> np.ndarray:
@@ -114,7 +117,7 @@ def parse_tracking(data: dict) -> TrackingSpec:
     items = t.get("agents")
     if not isinstance(items, list) or not items:
         raise InputError("tracking.agents", "give at least one [[tracking.agents]] table")
-    agents, x0, sps = [], [], []
+    agents, x0, sps, Ws = [], [], [], []
     for k, a in enumerate(items):
         w = f"tracking.agents[{k}]"
         _keys(a, AGENT_KEYS, w)
@@ -125,6 +128,8 @@ def parse_tracking(data: dict) -> TrackingSpec:
         vecs = {key: _vec(f"{w}.{key}", a[key]) for key in ("x_lower", "x_upper", "u_lower", "u_upper")}
         sub = _prefixed(w, lambda a=a, mats=mats, vecs=vecs: TrackingSubsystem(a["name"], **mats, **vecs))
         agents.append(sub)
+        if "W" in a or "noise" in t:
+            Ws.append(_noise(f"{w}.W" if "W" in a else "tracking.noise", a.get("W", t.get("noise")), sub.n))
         x0.append(_vec(f"{w}.x0", a.get("x0", np.zeros(sub.n)), sub.n))
         sps.append(_setpoints(f"{w}.setpoints", a.get("setpoints"), sub.p))
     couplings = []
@@ -137,14 +142,27 @@ def parse_tracking(data: dict) -> TrackingSpec:
     cons = []
     for k, c in enumerate(t.get("constraints", [])):
         w = f"tracking.constraints[{k}]"
-        _keys(c, {"H", "l", "name"}, w)
+        _keys(c, {"H", "l", "name", "p"}, w)
         if not isinstance(c.get("H"), dict):
             raise InputError(f"{w}.H", "must be a table {agent = [row]}")
+        pc = check_probability(f"{w}.p", c["p"]) if "p" in c else 0.0
         cons.append(CouplingConstraint({str(n): _vec(f"{w}.H.{n}", r) for n, r in c["H"].items()},
-                                       as_scalar(f"{w}.l", c.get("l")), str(c.get("name", f"coupling {k}"))))
+                                       as_scalar(f"{w}.l", c.get("l")), str(c.get("name", f"coupling {k}")), pc))
     net = _prefixed("tracking", lambda: InteractionNetwork(tuple(agents), tuple(couplings), tuple(cons)))
     tau = as_scalar("tracking.tau", t.get("tau", 1.0), positive=True)
-    return TrackingSpec(net, np.concatenate(x0), tuple(sps), "linear", tau,
+    stochastic = None
+    if Ws:
+        if len(Ws) != len(agents):
+            raise InputError("tracking.noise", "give the noise of every agent (tracking.noise, or W in each agent)")
+        missing = [k for k, c in enumerate(cons) if c.p <= 0]
+        if missing:
+            raise InputError(f"tracking.constraints[{missing[0]}].p", "a case with noise needs the allowed violation "
+                             "probability p of every coupling constraint (8.3c)")
+        stochastic = {"W": Ws, "p_state": check_probability("tracking.p_state", t.get("p_state", 0.1)),
+                      "p_input": check_probability("tracking.p_input", t.get("p_input", 0.1))}
+    elif "p_state" in t or "p_input" in t:
+        raise InputError("tracking.noise", "p_state and p_input are chance levels: give the noise (tracking.noise)")
+    return TrackingSpec(net, np.concatenate(x0), tuple(sps), "linear", tau, stochastic=stochastic,
                         goal_tolerance=as_scalar("tracking.goal_tolerance", t.get("goal_tolerance", 0.02), positive=True),
                         deadlock_window=max(1, int(round(as_scalar("tracking.deadlock_window_s",
                                                                    t.get("deadlock_window_s", 20 * tau), positive=True) / tau))),
@@ -175,6 +193,11 @@ def _noise(where, v, n=4) -> np.ndarray:
     if np.ndim(v) == 0:
         s = as_scalar(where, v, nonnegative=True)
         return s * np.eye(n)
+    if np.ndim(v) == 1:
+        d = _vec(where, v, n)
+        if np.any(d < 0):
+            raise InputError(where, "a diagonal covariance needs entries >= 0")
+        return np.diag(d)
     from .._checks import check_covariance
 
     return check_covariance(where, _mat(where, v), n)

@@ -15,6 +15,7 @@ Everything the agent needs on-line from its neighbours travels in messages (see
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,6 +80,24 @@ class SDPCAgentDesign(PersistentDesign):
     obstacle_radii: np.ndarray   # R_h^o
     f_obstacle: float            # f(p^o) (8.29)
     f_pair: float                # f(p_ij) (8.35)
+    # linear coupling chance constraints (8.3c) sum_j d_{l,j}' x_j <= b_l this agent takes part in (general case)
+    coupling_rows: np.ndarray | None = None        # d_{l,i}, (rows, n)
+    coupling_bounds: np.ndarray | None = None      # b_l
+    coupling_f: np.ndarray | None = None           # f(p_l^c)
+    coupling_share: np.ndarray | None = None       # 1 / nu_l of (8.7a), (8.20)
+    coupling_ids: np.ndarray | None = None         # l, the row's index in the network
+    coupling_terminal: np.ndarray | None = None    # f(p_l) sqrt(sum_j d_{l,j}' X_bar_j d_{l,j}) of (8.19)
+    coupling_neighbours: np.ndarray | None = None  # the constraint neighbours N_i (agent indices)
+
+    def __post_init__(self):
+        n = np.shape(self.A)[0]
+        for name, shape in (("coupling_rows", (0, n)), ("coupling_bounds", (0,)), ("coupling_f", (0,)),
+                            ("coupling_share", (0,)), ("coupling_ids", (0,)), ("coupling_terminal", (0,)),
+                            ("coupling_neighbours", (0,))):
+            v = getattr(self, name)
+            object.__setattr__(self, name, np.zeros(shape) if v is None else np.asarray(v, dtype=float).reshape(
+                (-1, n) if name == "coupling_rows" else (-1,)))
+        super().__post_init__()
 
     @classmethod
     def _fix_shapes(cls, kw: dict) -> None:
@@ -132,7 +151,7 @@ def tracking_matrix(A, B, C, where: str = "agents") -> tuple[np.ndarray, np.ndar
 
 def design_dpsmpc_tracking(robots, *, N: int = 10, Q=1.0, R=1.0, T=100.0, tightening: str = "gaussian",
                            lam: float = 0.99, faces: int = 16, p_pair: float = 0.3, p_obstacle: float = 0.2,
-                           obstacles=(), terminal_noise_scale: float = 1.0) -> SDPCDesign:
+                           obstacles=(), terminal_noise_scale: float = 1.0, where: str = "robots.fleet") -> SDPCDesign:
     """The fixed-gain design of §8.2-8.3 for a list of robots.
 
     Parameters
@@ -154,6 +173,10 @@ def design_dpsmpc_tracking(robots, *, N: int = 10, Q=1.0, R=1.0, T=100.0, tighte
     obstacles : sequence of (centre, radius)
     terminal_noise_scale : float
         W_bar = scale * W in (8.14) (>= 1).
+    where : str
+        The case-file table of the agents, for error messages.
+
+    ``Q``, ``R`` and ``T`` may also be lists with one weight per agent.
     """
     N = as_int("controller.horizon", N, minimum=1, maximum=10_000)
     if tightening not in ("gaussian", "cantelli"):
@@ -173,19 +196,19 @@ def design_dpsmpc_tracking(robots, *, N: int = 10, Q=1.0, R=1.0, T=100.0, tighte
     for i, rb in enumerate(robots):
         A, B, C = (np.asarray(rb[k], dtype=float) for k in ("A", "B", "C"))
         n, m = B.shape
-        W = check_covariance(f"robots.fleet[{i}].W", rb["W"], n)
-        Qi = weight_matrix("controller.Q", Q, n, definite=True)
-        Ri = weight_matrix("controller.R", R, m, definite=True)
-        Ti = weight_matrix("controller.T", T, C.shape[0], definite=True)
+        W = check_covariance(f"{where}[{i}].W", rb["W"], n)
+        Qi = weight_matrix("controller.Q", Q[i] if isinstance(Q, (list, tuple)) else Q, n, definite=True)
+        Ri = weight_matrix("controller.R", R[i] if isinstance(R, (list, tuple)) else R, m, definite=True)
+        Ti = weight_matrix("controller.T", T[i] if isinstance(T, (list, tuple)) else T, C.shape[0], definite=True)
         Pr = sla.solve_discrete_are(A, B, Qi, Ri)
         K = -np.linalg.solve(Ri + B.T @ Pr @ B, B.T @ Pr @ A)
         F = A + B @ K
         P = sla.solve_discrete_lyapunov(F.T, Qi + K.T @ Ri @ K)                  # (8.12)
         Xbar = sla.solve_discrete_lyapunov(F, scale * W)                          # (8.14)
-        Mx, Mu = tracking_matrix(A, B, C, f"robots.fleet[{i}]")
-        fi = [_f(tightening, p, f"robots.fleet[{i}].p_input") for p in rb.get("p_input", [])]
-        fs = [_f(tightening, p, f"robots.fleet[{i}].p_state") for p in rb.get("p_state", [])]
-        radius = as_scalar(f"robots.fleet[{i}].radius", rb["radius"], nonnegative=True)
+        Mx, Mu = tracking_matrix(A, B, C, f"{where}[{i}]")
+        fi = [_f(tightening, p, f"{where}[{i}].p_input") for p in rb.get("p_input", [])]
+        fs = [_f(tightening, p, f"{where}[{i}].p_state") for p in rb.get("p_state", [])]
+        radius = as_scalar(f"{where}[{i}].radius", rb["radius"], nonnegative=True)
         agents.append(SDPCAgentDesign(
             index=i, name=rb["name"], N=N, A=A, B=B, C=C, BwWBw=W, K=K, Q=Qi, R=Ri, T=Ti, P=0.5 * (P + P.T),
             Xbar=0.5 * (Xbar + Xbar.T), Mx=Mx, Mu=Mu,
@@ -195,11 +218,83 @@ def design_dpsmpc_tracking(robots, *, N: int = 10, Q=1.0, R=1.0, T=100.0, tighte
             state_bounds=np.asarray(rb.get("state_bounds", []), dtype=float), f_state=np.array(fs),
             lam=lam, tightening=tightening, faces=H, radius=radius, obstacles=centres, obstacle_radii=radii,
             f_obstacle=f_obs, f_pair=f_pair))
-    _check_terminal_room(agents)
+    _check_terminal_room(agents, where)
     return SDPCDesign(tuple(agents), float(sum(np.trace(a.Xbar) for a in agents)))
 
 
-def _check_terminal_room(agents) -> None:
+def design_sdpc_network(net, W, *, N: int = 10, Q=1.0, R=1.0, T=100.0, tightening: str = "gaussian",
+                        lam: float = 0.99, p_state: float = 0.1, p_input: float = 0.1, p_coupling=(),
+                        terminal_noise_scale: float = 1.0) -> SDPCDesign:
+    """The fixed-gain design of §8.1-8.2 for independent subsystems (8.1) with linear coupling chance constraints
+    (8.3c), the general algorithm the robots of §8.3 specialise.
+
+    Parameters
+    ----------
+    net : InteractionNetwork
+        The agents (A_i, B_i, tracking outputs C_i, box limits: the local chance constraints (8.3a), (8.3b)) and the
+        coupling constraints sum_j H_j y_j <= l: with y_j = C_j x_j these are (8.3c) with d_{l,j} = C_j' H_j.
+        Dynamic couplings are refused: Chapter 8 assumes independent dynamics.
+    W : sequence of (n_i, n_i) arrays
+        The covariance of w_i (B_w = I).
+    p_state, p_input : float
+        p^x and p^u of every box row.
+    p_coupling : sequence of float
+        p_l^c of every coupling constraint, in the network's order.
+    Other parameters as for :func:`design_dpsmpc_tracking`.
+    """
+    if net.couplings:
+        raise InputError("tracking.couplings", "dpsmpc-tracking (Chapter 8) assumes independent dynamics (8.1): "
+                         "remove the couplings, or run dpc")
+    if net.pairs:
+        raise InputError("tracking", "collision pairs of a [tracking] case are not chance constraints; use [robots]")
+    agents = []
+    for i, a in enumerate(net.agents):
+        rows, bounds = _box_rows(a.x_lower, a.x_upper, a.n)
+        urows, ubounds = _box_rows(a.u_lower, a.u_upper, a.m)
+        agents.append({"name": a.name, "A": a.A, "B": a.B, "C": a.C, "W": W[i], "radius": 0.0,
+                       "state_rows": rows, "state_bounds": bounds, "p_state": [p_state] * len(bounds),
+                       "input_rows": urows, "input_bounds": ubounds, "p_input": [p_input] * len(ubounds)})
+    base = design_dpsmpc_tracking(agents, N=N, Q=Q, R=R, T=T, tightening=tightening, lam=lam, faces=3,
+                                  terminal_noise_scale=terminal_noise_scale, where="tracking.agents")
+    cons = net.coupling_constraints                # (rows {agent index: H_j}, l, name)
+    if len(p_coupling) != len(cons):
+        raise InputError("tracking.constraints", f"give p for each of the {len(cons)} coupling constraints")
+    per_agent = [[] for _ in net.agents]
+    for l, ((rows, bound, _), p) in enumerate(zip(cons, p_coupling)):
+        f = _f(tightening, p, f"tracking.constraints[{l}].p")
+        d = {j: net.agents[j].C.T @ np.asarray(h, dtype=float) for j, h in rows.items()}       # d_{l,j} = C_j' H_j
+        spread = f * np.sqrt(sum(float(dj @ base.agents[j].Xbar @ dj) for j, dj in d.items()))  # (8.19)
+        for j, dj in d.items():
+            per_agent[j].append((dj, float(bound), f, 1.0 / len(d), l, spread, sorted(set(d) - {j})))
+    out = []
+    for j, a in enumerate(base.agents):
+        items = per_agent[j]
+        neighbours = sorted({k for it in items for k in it[6]})
+        out.append(dataclasses.replace(
+            a, faces=np.zeros((0, 2)),
+            coupling_rows=np.array([it[0] for it in items]).reshape(-1, a.A.shape[0]),
+            coupling_bounds=np.array([it[1] for it in items]), coupling_f=np.array([it[2] for it in items]),
+            coupling_share=np.array([it[3] for it in items]), coupling_ids=np.array([it[4] for it in items], float),
+            coupling_terminal=np.array([it[5] for it in items]), coupling_neighbours=np.array(neighbours, float)))
+    return SDPCDesign(tuple(out), base.trace_Xbar)
+
+
+def _box_rows(lower, upper, size):
+    """lower <= v <= upper as rows r' v <= b (finite sides only)."""
+    rows, bounds = [], []
+    for k in range(size):
+        e = np.zeros(size)
+        e[k] = 1.0
+        if np.isfinite(upper[k]):
+            rows.append(e)
+            bounds.append(float(upper[k]))
+        if np.isfinite(lower[k]):
+            rows.append(-e)
+            bounds.append(-float(lower[k]))
+    return np.array(rows).reshape(-1, size), np.array(bounds)
+
+
+def _check_terminal_room(agents, where: str = "robots.fleet") -> None:
     """(8.16): the steady-state input tightening must leave room; else no z~ satisfies (8.18)."""
     for a in agents:
         if not len(a.input_rows):
@@ -208,6 +303,6 @@ def _check_terminal_room(agents) -> None:
         tight = a.input_bounds - np.sqrt(np.einsum("ij,jk,ik->i", a.input_rows, U, a.input_rows)) * a.f_input
         if np.any(tight <= 0):
             r = int(np.argmin(tight))
-            raise InputError(f"robots.fleet[{a.index}].p_input", f"robot {a.name!r}: the steady-state tightening of "
+            raise InputError(f"{where}[{a.index}].p_input", f"agent {a.name!r}: the steady-state tightening of "
                              f"input row {r} (8.16) exceeds its bound {a.input_bounds[r]:g} (margin {tight[r]:.3g}); "
                              "raise p_input, lower W or choose a longer sample time")

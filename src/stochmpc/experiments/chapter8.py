@@ -267,7 +267,74 @@ def exp_fleets(ctx: Context) -> dict:
                       "the two halves of (8.38) no longer add up, and collisions rise with q. " + NOTES)
 
 
-EXPERIMENTS = {"fig-8.1": exp_fig_8_1, "fig-8.3": exp_fig_8_3, "fig-8.7": exp_fig_8_7, "fleets": exp_fleets}
+def exp_platoon(ctx: Context) -> dict:
+    """The general algorithm of §8.1-8.2 on independent subsystems with linear coupling chance constraints (8.3c):
+    a platoon whose spacing rows bind."""
+    from ..sim.stats import clopper_pearson
+
+    case = builtin_case("platoon-4")
+    R = ctx.runs(200, 40)
+    run = run_case(case, "dpsmpc-tracking", runs=R, workers=ctx.workers, executor=ctx.executor,
+                   progress=ctx.progress, keep_trajectories=min(R, 40))
+    d, sc = run.document, run.result.scenario
+    X = np.array([r.x for r in run.result.records])
+    tau = case.tracking.tau
+    t = np.arange(X.shape[1]) * tau
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    for i, name in enumerate(sc.network.names):
+        axes[0].plot(t, X[0, :, 2 * i], color=f"C{i}", label=name)
+        axes[0].axhline(sc.setpoints[i][0][1][0], color=f"C{i}", ls=":", lw=0.8)
+    axes[0].set_xlabel("t (s)")
+    axes[0].set_ylabel("position (m); goals dotted")
+    axes[0].legend(fontsize=8)
+    gaps = X[:, :, 0:-2:2] - X[:, :, 2::2]
+    for k in range(gaps.shape[2]):
+        for g in gaps[:, :, k]:
+            axes[1].plot(t, g, color=f"C{k}", alpha=0.08, lw=0.6)
+        axes[1].plot(t, gaps[:, :, k].mean(axis=0), color=f"C{k}", label=f"v{k + 1} - v{k + 2}")
+    axes[1].axhline(5.0, color="k", ls="--", lw=0.8, label="5 m")
+    axes[1].set_ylim(4.0, 11.0)
+    axes[1].set_xlabel("t (s)")
+    axes[1].set_ylabel("gap (m)")
+    axes[1].legend(fontsize=8)
+    rows = []
+    coupling = [i for i, c in enumerate(sc.constraints) if c.kind == "coupling"]
+    window = slice(sc.steps - 40, sc.steps)
+    for k, i in enumerate(coupling):
+        counts = run.result.violation_counts[i]
+        axes[2].plot(np.arange(sc.steps) * tau, counts / R, color=f"C{k}", lw=0.8, label=sc.constraints[i].name)
+        seg = counts[window]
+        lows = [clopper_pearson(int(c), R, 1 - 0.05 / sc.steps)[0] for c in counts]
+        rows.append(row("violation frequency, last 40 steps", float(seg.sum() / (R * 40)), None,
+                        method="dpsmpc-tracking", constraint=sc.constraints[i].name, p=sc.constraints[i].p, runs=R,
+                        steps_with_ci_above_p=int(sum(lo > sc.constraints[i].p for lo in lows))))
+    axes[2].axhline(0.1, color="k", ls=":", label="p = 0.1")
+    axes[2].set_xlabel("t (s)")
+    axes[2].set_ylabel(f"violation frequency over {R} runs")
+    axes[2].legend(fontsize=7)
+    fig.suptitle("platoon-4: four vehicles keep 5 m apart w.p. 0.9 while their goals crowd them")
+    save_figure(fig, ctx.out / "platoon.png")
+    final_gaps = gaps[:, -40:, :].mean(axis=(0, 1))
+    rows += [row("mean final gap (m)", float(g), None, method="dpsmpc-tracking", pair=f"v{k + 1}-v{k + 2}")
+             for k, g in enumerate(final_gaps)]
+    rows += [row("fallback steps", d["fallback_steps"], None, method="dpsmpc-tracking"),
+             row("agent step (median)", d["agent_step_time_ms"]["median"], None, method="dpsmpc-tracking", unit="ms"),
+             row("messages per network step", d["messages_per_step"], None, method="dpsmpc-tracking"),
+             row("numbers per network step", d["message_floats_per_step"], None, method="dpsmpc-tracking"),
+             row("leader at its goal (fraction of runs)", d["goal_reached"]["v1"], None, method="dpsmpc-tracking")]
+    notes = ("Beyond the thesis, which shows its general algorithm only on robots. The goals (60, 58, 56, 54 m) are "
+             "closer than the 5 m the rows keep. The leader parks; each follower queues where the spacing row holds "
+             "with equality in its tightened form, so the rows are active and their violation frequency sits at p "
+             "(Gaussian noise, exact factor). The per-step frequencies are binomial counts over independent runs; "
+             "steps_with_ci_above_p counts the steps whose Clopper-Pearson interval (Bonferroni over the steps) lies "
+             "above p. The followers are reported as stalled short of their goals (deadlocks): they are blocked by the "
+             "rows, as they should be.")
+    return experiment("platoon", "General Chapter 8 case: linear coupling chance constraints (8.3c) on a platoon",
+                      rows, ["platoon.png"], notes)
+
+
+EXPERIMENTS = {"fig-8.1": exp_fig_8_1, "fig-8.3": exp_fig_8_3, "fig-8.7": exp_fig_8_7, "fleets": exp_fleets,
+               "platoon": exp_platoon}
 
 
 def orca_swap(n: int, runs: int = 5, seed: int = 0, max_speed: float = 3.0, substeps: int = 4) -> dict | None:

@@ -63,17 +63,23 @@ class TrackingScenario:
     constraints_from: int = 0
     actors: object = field(default=None, repr=False)
     area: tuple | None = None          # robots: the working area (width, height), for plots
+    noise_cov: tuple = ()              # Chapter 8: W_i of w_i on every agent's state (B_w = I); () is noise-free
+    p_local: tuple = (0.0, 0.0)        # Chapter 8: p^x and p^u of each side of the box rows
 
     def __post_init__(self):
         net = self.network
         rows = []
+        px, pu = self.p_local
+        # a box row counts both sides: its allowed probability is the union bound of the two one-sided rows
         for i, a in enumerate(net.agents):
             for k in range(a.n):
-                rows.append(LimitRow(f"{a.name}: x[{k + 1}] in X", "state", i))
+                sides = np.isfinite(a.x_lower[k]) + np.isfinite(a.x_upper[k])
+                rows.append(LimitRow(f"{a.name}: x[{k + 1}] in X", "state", i, float(min(1.0, sides * px))))
             for k in range(a.m):
-                rows.append(LimitRow(f"{a.name}: u[{k + 1}] in U", "input", i))
-        for _, _, name in net.coupling_constraints:
-            rows.append(LimitRow(name, "coupling", None))
+                sides = np.isfinite(a.u_lower[k]) + np.isfinite(a.u_upper[k])
+                rows.append(LimitRow(f"{a.name}: u[{k + 1}] in U", "input", i, float(min(1.0, sides * pu))))
+        for c in net.constraints:
+            rows.append(LimitRow(c.name, "coupling", None, float(c.p)))
         for i, j in net.collision_pairs:
             rows.append(LimitRow(f"no collision {net.agents[i].name}-{net.agents[j].name}", "coupling", None))
         object.__setattr__(self, "constraints", tuple(rows))
@@ -99,9 +105,15 @@ def eta(state) -> np.ndarray:
 
 
 def simulate_tracking(sc: TrackingScenario, seed, keep_trajectory: bool = False) -> RunRecord:
-    """One closed loop. The plant is deterministic (Chapter 7 has no noise), so ``seed`` only labels the run."""
-    del seed
+    """One closed loop. Chapter 7's plant is deterministic (``seed`` only labels the run); with ``noise_cov``
+    (Chapter 8) every agent's w_i is drawn from ``seed``, agent by agent."""
     net = sc.network
+    if sc.noise_cov:
+        rng = np.random.default_rng(seed)
+        chol = [np.linalg.cholesky(np.asarray(W, dtype=float) + 1e-15 * np.eye(len(W))) for W in sc.noise_cov]
+        noise = np.hstack([rng.standard_normal((sc.steps, len(L))) @ L.T for L in chol])
+    else:
+        noise = None
     A, B, C = net.collective()
     offn, offm, offp = net.offsets("n"), net.offsets("m"), net.offsets("p")
     M = net.M
@@ -141,12 +153,14 @@ def simulate_tracking(sc: TrackingScenario, seed, keep_trajectory: bool = False)
             y_ref[t] = np.concatenate(yrefs)
             if plans is not None:
                 plans.append(np.concatenate(plan, axis=1))
-            for _, fallback, infeasible, _ in infos:
-                counts["predict"] += 1
+            for strategy, fallback, infeasible, _ in infos:
+                counts["reset" if strategy == "reset" else "predict"] += 1
                 counts["fallback"] += bool(fallback)
                 counts["infeasible"] += bool(infeasible)
             if robot is None:
-                x[t + 1] = A @ x[t] + B @ u[t]                    # (7.5)
+                x[t + 1] = A @ x[t] + B @ u[t]                    # (7.5); (8.1) with the noise
+                if noise is not None:
+                    x[t + 1] += noise[t]
             else:
                 acc = u[t].reshape(M, 2)
                 h = sc.tau / sc.substeps
