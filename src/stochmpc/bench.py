@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .cases import builtin_case
-from .cases.runner import scenario_for
+from .cases.runner import run_case, scenario_for
 from .sim.closed_loop import noise_sequence, simulate
 
 
@@ -407,6 +407,15 @@ def run_bench(json_path=None, quick: bool = False,
                   + (f" | ORCA: step {o['step_ms_median']:.2f} ms, runs with a collision "
                      f"{o['runs_with_any_collision']:.2f}, all at goal after {o['time_all_at_goal_s']} s" if o else
                      " | ORCA: pip install 'stochmpc[bench]' (pyrvo)"))
+        # the general case of §8.1-8.2: linear coupling chance constraints (platoon-4)
+        doc_p = run_case(builtin_case("platoon-4"), "dpsmpc-tracking", runs=1 if quick else 4, workers=1).document
+        platoon = {"agent_step_ms_median": doc_p["agent_step_time_ms"]["median"],
+                   "network_step_ms_median": doc_p["network_step_time_ms"]["median"],
+                   "message_floats_per_step": doc_p["message_floats_per_step"]}
+        fleets.append({"case": "platoon-4", **platoon})
+        print(f"dpsmpc-tracking platoon-4 (coupling rows (8.3c)): agent step {1e3 * platoon['agent_step_ms_median']:6.1f}"
+              f" us, network step {platoon['network_step_ms_median']:6.2f} ms, "
+              f"{platoon['message_floats_per_step']:.0f} numbers per step")
     doc = {"machine": platform.machine(), "python": platform.python_version(), "entries": entries,
            "peers": peers, "memory": memory, "throughput": throughput, "scaling": scaling,
            "scaling_network": network, "tracking": tracking, "fleets": fleets}

@@ -182,8 +182,11 @@ def building_fields(case: Case, result: MonteCarloResult) -> dict:
     violated = sum(rows[i]["violations"] for i in comfort)
     # a zone violates its band at a step when either of its two rows does; the rows cannot both be violated
     freq = violated / (counted / 2) if counted else float("nan")
+    per_run = (result.violated[:, comfort].sum(axis=1) / (counted / 2 / result.runs)
+               if result.violated is not None and counted else np.full(result.runs, np.nan))
     return {"heating_energy_kwh": _mean_ci(energy), "comfort_violation_kelvin_hours": _mean_ci(kh),
-            "comfort_violation_frequency": freq, "step_hours": hours, "days": result.scenario.steps * hours / 24,
+            "comfort_violation_frequency": freq, "comfort_violation_frequency_per_run": _mean_ci(per_run),
+            "step_hours": hours, "days": result.scenario.steps * hours / 24,
             "energy_note": "sum over zones and steps of |u| (kW) times the step length; u < 0 (cooling) counts too"}
 
 

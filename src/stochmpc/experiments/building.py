@@ -193,11 +193,40 @@ def exp_building_tradeoff(ctx: Context) -> dict:
             rows.append(row("comfort violation per run (K h)", kh["mean"], None, method=method, ci=kh["ci95"], unit="K h",
                             **knob_key))
             rows.append(row("comfort violation frequency", b["comfort_violation_frequency"], None, method=method,
-                            **knob_key))
+                            ci=b["comfort_violation_frequency_per_run"]["ci95"], **knob_key))
+            zone_steps = b["comfort_violation_frequency"] * 3 * d["steps"]
+            rows.append(row("mean depth of a violation (K)", kh["mean"] / (zone_steps * b["step_hours"])
+                            if zone_steps else None, None, method=method, unit="K", **knob_key))
             rows.append(row("fallback or infeasible steps", d["fallback_steps"] + d["infeasible_steps"], None,
                             method=method, **knob_key))
             pts.append((e["mean"], kh["mean"], knob))
         fronts[method] = pts
+    # robust MPC's front: its points by energy, with nominal MPC as its w_max = 0 end; a stochastic point above it
+    # (more K h at the same kWh) is dominated by some robust tuning
+    front = sorted(fronts.get("robust", []) + fronts.get("nominal", []))
+    for method in ("psmpc-fixed", "ifsmpc", "tsmpc", "avsmpc"):
+        for e_, kh_, knob in fronts.get(method, []):
+            if len(front) >= 2 and front[0][0] <= e_ <= front[-1][0]:
+                ref = float(np.interp(e_, [f[0] for f in front], [f[1] for f in front]))
+                rows.append(row("K h above robust MPC's front at the same energy", kh_ - ref, None, method=method,
+                                p=knob, unit="K h", on_or_below=int(kh_ <= ref)))
+    # the shared tube gain: how deep violations go, and what heating costs, as K stiffens (p = 0.2)
+    gain_days = 2.0 if ctx.quick else 5.0
+    gain_case = _tradeoff_case(gain_days).with_risk("output", 0.2)
+    for g in (0.3, 0.1, 0.03):
+        for method in ("ifsmpc", "psmpc-fixed"):
+            d = run_case(gain_case.with_controller(gain_R=g * np.eye(3)), method, runs=ctx.runs(6, 2),
+                         workers=ctx.workers, executor=ctx.executor, progress=ctx.progress).document
+            b = d["building"]
+            zone_steps = b["comfort_violation_frequency"] * 3 * d["steps"]
+            key = {"gain_R": g, "p": 0.2, "days": gain_days}
+            rows.append(row("heating energy per run (kWh)", b["heating_energy_kwh"]["mean"], None, method=method,
+                            unit="kWh", variant="tube-gain check", **key))
+            rows.append(row("comfort violation per run (K h)", b["comfort_violation_kelvin_hours"]["mean"], None,
+                            method=method, unit="K h", variant="tube-gain check", **key))
+            rows.append(row("mean depth of a violation (K)", b["comfort_violation_kelvin_hours"]["mean"] /
+                            (zone_steps * b["step_hours"]) if zone_steps else None, None, method=method, unit="K",
+                            variant="tube-gain check", **key))
     fig, ax = plt.subplots(figsize=(8, 5.5))
     for i, (method, pts) in enumerate(fronts.items()):
         xs, ys = [p[0] for p in pts], [p[1] for p in pts]
@@ -220,7 +249,24 @@ def exp_building_tradeoff(ctx: Context) -> dict:
              f"{float(c.gain_R[0, 0]) if c.gain_R is not None else float(c.R[0, 0]):g} I); p-SMPC uses reset_policy = "
              f"{c.reset_policy}. The stochastic methods sweep p^x, robust MPC its assumed |w| <= w_max (t-SMPC and "
              "av-SMPC keep w_max = 2). Energy is the sum of |u| (kW) over zones and 20-minute steps; K h is the sum "
-             "over zones and steps of how far a zone lies outside its band, times the step length.")
+             "over zones and steps of how far a zone lies outside its band, times the step length. Robust MPC's front "
+             "runs through its w_max points, with nominal MPC as its w_max = 0 end; the rows 'K h above robust MPC's "
+             "front' compare every stochastic point inside that energy range. Findings (full run, 10 runs x 12.9 "
+             "days):\n"
+             "* p-SMPC lies below the front at every p in range. At p = 0.3 and 0.4 it uses less energy than nominal "
+             "MPC, outside the range. Its measured frequency is within its interval of p at p = 0.2 and 0.3 (the "
+             "Gaussian factor is exact and the rows bind), below p otherwise.\n"
+             "* t-SMPC and av-SMPC are below the front for p <= 0.1 and above it beyond. Their p sets only the "
+             "first predicted step's tightening; every later step keeps worst-case margins for |w| <= 2 (4.4). So "
+             "the heating plan hardly changes with p (their energy moves by about 11 kWh over the sweep, p-SMPC's "
+             "by 20), while the first-step violations grow with it.\n"
+             "* ifsmpc is above the front for p >= 0.1, while its frequency stays below p at every point (its "
+             "guarantee). At a given frequency its violations go deeper than the others' (rows 'mean depth'). The "
+             "cause is the indirect feedback: the nominal is never re-planned from the measured state, so a realised "
+             "error is corrected by the fixed gain K alone. The 'tube-gain check' rows show it: with a stiffer K "
+             "(gain_R from 0.3 to 0.1 and 0.03, p = 0.2), ifsmpc's violations get shallower and its heating drops. "
+             "p-SMPC gains too. The gain_R = 0.3 shared by every method, chosen for the tube methods, is a poor "
+             "gain for the methods that lean on K, and worth sweeping on a user's own building.")
     return experiment("building-tradeoff", "Building: the energy-comfort trade-off of every method (beyond §4.3)",
                       rows, ["building-tradeoff.png"], notes)
 

@@ -97,9 +97,10 @@ def exp_chance_closed_loop(ctx: Context) -> dict:
              "(the pooled window rate is not: steps of one run are correlated). ifsmpc holds p at every step; "
              "p-SMPC with the cost choice of §3.2.4 and rismpc exceed it. The cause, measured above: after an S2 step "
              "the next violation frequency is far above p, after an S1 step it is below. S2 is chosen when S1 is "
-             "expensive, i.e. when |w| was large (the noise also moves the heavily weighted x2); half of those errors "
-             "point at the bound, and S2's tightening covers the unconditional spread of the error, not the error "
-             "already realised. rismpc falls back to the prediction exactly when the measured state violates the "
+             "expensive, i.e. when |w| was large (the noise also moves the heavily weighted x2). About half of those "
+             "errors point at the bound (the sample counts above). S2's tightening covers the unconditional spread of "
+             "the error, not the error already realised, so after those steps the next violation frequency is several "
+             "times p. rismpc falls back to the prediction exactly when the measured state violates the "
              "bound, the worst possible selection.")
     return experiment("chance-closed-loop", "Closed-loop chance constraints: p-SMPC, ifsmpc and rismpc (beyond the "
                       "thesis)", rows, ["chance-closed-loop.png"], notes)

@@ -63,6 +63,7 @@ class RunRecord:
     messages: int = 0                            # networks: messages routed
     message_floats: int = 0                      # networks: numbers they carried
     excess: np.ndarray | None = None             # (n_constraints,): sum over counted steps of max(0, a'v - b_t)
+    violated: np.ndarray | None = None           # (n_constraints,): counted steps with the row violated
 
 
 def noise_sequence(noise: NoiseModel, seed: np.random.SeedSequence, steps: int) -> np.ndarray:
@@ -141,8 +142,9 @@ def simulate(scenario: Scenario, seed: np.random.SeedSequence, keep_trajectory: 
     first = np.array([0 if c.kind == "input" else sc.constraints_from for c in sc.constraints], dtype=int)
     counted = np.arange(sc.steps)[None, :] >= first[:, None]
     excess = np.where(counted, np.maximum(over, 0.0), 0.0).sum(axis=1)
+    violated = (viol & counted).sum(axis=1)
     cost = float(np.einsum("ti,ij,tj->", x[:-1], sc.Q, x[:-1]) + np.einsum("ti,ij,tj->", u, sc.R, u))
     half = sc.steps // 2
     mss = float(np.mean(np.sum(x[half:sc.steps] ** 2, axis=1))) if sc.steps else float("nan")
     return RunRecord(viol, counts, times, cost, float(np.abs(u).sum()), mss,
-                     x if keep_trajectory else None, u if keep_trajectory else None, excess=excess)
+                     x if keep_trajectory else None, u if keep_trajectory else None, excess=excess, violated=violated)

@@ -59,6 +59,7 @@ class BatchSummary:
     message_floats: int = 0
     extras: list = field(default_factory=list)  # [(run index, small dict)]: per-run findings (collisions, goals)
     excess: np.ndarray | None = None            # (runs in batch, n_constraints): how far violations went
+    violated: np.ndarray | None = None          # (runs in batch, n_constraints): violated counted steps
 
 
 def _summarise(indices, records: list[RunRecord], keep: list[bool], joint_rows: np.ndarray) -> BatchSummary:
@@ -85,7 +86,8 @@ def _summarise(indices, records: list[RunRecord], keep: list[bool], joint_rows: 
         agent_time_max=float(agent_times.max()) if agent_times is not None and agent_times.size else 0.0,
         messages=int(sum(r.messages for r in records)), message_floats=int(sum(r.message_floats for r in records)),
         extras=[(int(i), _small(r.extras)) for i, r in zip(indices, records) if getattr(r, "extras", None) is not None],
-        excess=(np.array([r.excess for r in records]) if all(r.excess is not None for r in records) else None))
+        excess=(np.array([r.excess for r in records]) if all(r.excess is not None for r in records) else None),
+        violated=(np.array([r.violated for r in records]) if all(r.violated is not None for r in records) else None))
 
 
 def _small(extras: dict) -> dict:
@@ -130,6 +132,7 @@ class MonteCarloResult:
     message_floats: int = 0
     extras: list = field(default_factory=list)    # per run (by index): the scenario's findings, if any
     excess: np.ndarray | None = None              # (runs, n_constraints): sum of max(0, a'v - b_t) per run
+    violated: np.ndarray | None = None            # (runs, n_constraints): violated counted steps per run
 
     @classmethod
     def empty(cls, scenario: Scenario, seed: int, runs: int) -> MonteCarloResult:
@@ -165,6 +168,10 @@ class MonteCarloResult:
             if self.excess is None:
                 self.excess = np.zeros((self.runs, b.excess.shape[1]))
             self.excess[b.indices] = b.excess
+        if b.violated is not None:
+            if self.violated is None:
+                self.violated = np.zeros((self.runs, b.violated.shape[1]), dtype=np.int64)
+            self.violated[b.indices] = b.violated
         if b.extras:
             if len(self.extras) < self.runs:
                 self.extras.extend([None] * (self.runs - len(self.extras)))
