@@ -73,42 +73,30 @@ class _PRSController:
         # rows: [terminal equalities (origin)]; state rows k = 1..N-1; input rows k = 0..N-1; terminal set rows
         G, E, table_cols, steps = [], [], [], []
         pv_steps, pv_vecs, pv_srcs = [], [], []          # for a preview: each row's step, state vector, source
+
+        def add(g, e, column, state_step, pv_step, pv_vec, pv_src):
+            G.append(g)
+            E.append(e)
+            table_cols.append(column)
+            steps.append(state_step)
+            pv_steps.append(pv_step)
+            pv_vecs.append(pv_vec)
+            pv_srcs.append(pv_src)
+
         if d.terminal == "origin":
-            G.append(pred.Gx[N])
-            E.append(pred.Ox[N])
-            table_cols += [("zero", 0, i) for i in range(n)]
-            steps += [-1] * n
-            pv_steps += [N] * n
-            pv_vecs += list(np.eye(n))
-            pv_srcs += [-1] * n
+            for i in range(n):
+                add(pred.Gx[N][i:i + 1], pred.Ox[N][i:i + 1], ("zero", 0, i), -1, N, np.eye(n)[i], -1)
         self._neq = n if d.terminal == "origin" else 0
         for k in range(1, N):
             for r, a in enumerate(d.state_rows):
-                G.append(a @ pred.Gx[k][None])
-                E.append(a @ pred.Ox[k][None])
-                table_cols.append(("state", k, r))
-                steps.append(k)
-                pv_steps.append(k)
-                pv_vecs.append(a)
-                pv_srcs.append(int(d.state_source[r]))
+                add((a @ pred.Gx[k])[None], (a @ pred.Ox[k])[None], ("state", k, r), k, k, a, int(d.state_source[r]))
         for k in range(N):
-            for s, c in enumerate(d.input_rows):
-                G.append(c @ pred.Gu[k][None])
-                E.append(c @ pred.Ou[k][None])
-                table_cols.append(("input", k, s))
-                steps.append(-1)
-                pv_steps.append(k)
-                pv_vecs.append(d.K.T @ c)
-                pv_srcs.append(int(d.input_source[s]))
+            for s_, c in enumerate(d.input_rows):
+                add((c @ pred.Gu[k])[None], (c @ pred.Ou[k])[None], ("input", k, s_), -1, k, d.K.T @ c,
+                    int(d.input_source[s_]))
         if d.terminal == "set":
             for i, hrow in enumerate(d.terminal_H):
-                G.append(hrow @ pred.Gx[N][None])
-                E.append(hrow @ pred.Ox[N][None])
-                table_cols.append(("terminal", N, i))
-                steps.append(-1)
-                pv_steps.append(N)
-                pv_vecs.append(hrow)
-                pv_srcs.append(-1)
+                add((hrow @ pred.Gx[N])[None], (hrow @ pred.Ox[N])[None], ("terminal", N, i), -1, N, hrow, -1)
         self._G = np.vstack(G) if G else np.zeros((0, nv))
         self._E = np.vstack(E) if E else np.zeros((0, n))
         self._state_step = np.array(steps, dtype=int)

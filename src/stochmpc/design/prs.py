@@ -32,14 +32,14 @@ from ..constraints import ChanceConstraint
 from ..model import LinearSystem, accepts_state_space, lqr_gain
 from ..noise import NoiseModel, make_noise
 from .io import PersistentDesign
-from .psmpc import design_psmpc
+from .psmpc import GainTables, design_psmpc
 
 PRS_METHODS = ("ifsmpc", "rismpc")
 TERMINALS = ("set", "origin", "none")
 
 
 @dataclass(frozen=True, eq=False)
-class PRSDesign(PersistentDesign):
+class PRSDesign(GainTables, PersistentDesign):
     """What ``ifsmpc`` and ``rismpc`` need on-line, built once (immutable, saveable without pickle).
 
     Attributes
@@ -87,15 +87,6 @@ class PRSDesign(PersistentDesign):
     SCALAR_FIELDS = ("method", "tightening", "terminal", "noise", "N")
     JSON_FIELDS = ("noise",)
     ROW_FIELDS = {"state_rows": "n", "input_rows": "m", "terminal_H": "n"}
-
-    @property
-    def Phi(self) -> np.ndarray:
-        """A + B K."""
-        return self.A + self.B @ self.K
-
-    @property
-    def table_length(self) -> int:
-        return self.state_rhs.shape[0] - 1
 
     @classmethod
     def _fix_shapes(cls, kwargs: dict) -> None:

@@ -49,8 +49,22 @@ MAX_TABLE = 600
 QUANTILE_POINTS = 2**15
 
 
+class GainTables:
+    """What every fixed-gain design with tightening tables by accumulated steps offers (p-SMPC, ifsmpc, rismpc)."""
+
+    @property
+    def Phi(self) -> np.ndarray:
+        """A + B K_bar."""
+        return self.A + self.B @ self.K
+
+    @property
+    def table_length(self) -> int:
+        """Largest J of the tightening tables; beyond it the stationary value is used."""
+        return self.state_rhs.shape[0] - 1
+
+
 @dataclass(frozen=True, eq=False)
-class PSMPCDesign(PersistentDesign):
+class PSMPCDesign(GainTables, PersistentDesign):
     """Offline ingredients of p-SMPC. Arrays are read-only; build with :func:`design_psmpc`.
 
     Attributes
@@ -118,16 +132,6 @@ class PSMPCDesign(PersistentDesign):
     ROW_FIELDS = {"state_rows": "n", "input_rows": "m", "terminal_H": "n"}
 
     # ------------------------------------------------------------------ derived
-    @property
-    def Phi(self) -> np.ndarray:
-        """A + B K_bar."""
-        return self.A + self.B @ self.K
-
-    @property
-    def table_length(self) -> int:
-        """Largest J of the tightening tables; beyond it the stationary value is used."""
-        return self.state_rhs.shape[0] - 1
-
     @property
     def terminal_set(self) -> Polytope:
         return Polytope(self.terminal_H, self.terminal_h)
