@@ -80,6 +80,7 @@ class SDPCAgent(RemoteStep):
 
     method = "dpsmpc-tracking"
     measures = "state"
+    KEEPS_AVOIDANCE_ROWS = False      # the optimised variant reads them in position space
 
     def __init__(self, design: SDPCAgentDesign, start, setpoints, memory: int | None = None):
         self.design = accept_design(design, SDPCAgentDesign, "stochmpc.design.stochastic_tracking")
@@ -194,6 +195,7 @@ class SDPCAgent(RemoteStep):
             ts.append(self._st_s)
             tf.append(self._st_f)
         self._tight_q, self._tight_s, self._tight_f = np.vstack(tq), np.concatenate(ts), np.concatenate(tf)
+        self._tight_s1 = np.sqrt(np.maximum(self._tight_s, 0.0)) * self._tight_f     # the same at X_t = 0 (S1)
         fixed_G.append(self._term_G)
         fixed_G0.append(np.zeros((self._term_G.shape[0], n)))
         fixed_b.append(self._term_b)
@@ -218,6 +220,19 @@ class SDPCAgent(RemoteStep):
         self._ks = np.arange(N)
         self._pos_G_flat = self._pos_G.reshape(-1, nth)
         self._pos_G0_flat = self._pos_G0.reshape(-1, n)
+        if p == 2:
+            # the whole broadcast (z~, positions, variances, radius) as one affine map of (theta, x_bar_t, pack X_t)
+            L1, L2 = 2 + 2 * (N + 1), 2 + 5 * (N + 1)
+            self._msg_th = np.zeros((L2 + 1, nth))
+            self._msg_th[:2, nv:] = np.eye(2)
+            self._msg_th[2:L1] = self._pos_G_flat
+            self._msg_x = np.zeros((L2 + 1, n))
+            self._msg_x[2:L1] = self._pos_G0_flat
+            self._msg_q = np.zeros((L2 + 1, self._zq.shape[1]))
+            self._msg_q[L1:L2] = self._zq
+            self._msg_c = np.zeros(L2 + 1)
+            self._msg_c[L1:L2] = self._zs
+            self._msg_c[-1] = d.radius
         self._sense = {}
         no = len(d.obstacle_radii)
         self._obs_sign = np.ones(no)
@@ -234,6 +249,7 @@ class SDPCAgent(RemoteStep):
         HiEtS, EHi = Hi @ E.T @ Sk, E @ Hi
         self._Lx = -Hi @ self._Fx + HiEtS @ (-self._eq_G0 + EHi @ self._Fx)
         self._Lg = (-Hi + HiEtS @ EHi) @ self._Fg
+        self._LF_x, self._LF_g = np.vstack([self._Lx, self._Fx]), np.vstack([self._Lg, self._Fg])
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -245,6 +261,7 @@ class SDPCAgent(RemoteStep):
         zvar = self._zs.reshape(N + 1, 3)                                   # variances from 0 (III, IV)
         self._own = Plan(z0.copy(), np.tile(z0, (N + 1, 1)), zvar.copy(), d.radius, -1)
         self._heard = {}
+        self._sign_for = None
         self._cap = -1
         self._allocate(len(d.obstacle_radii) + 1)
         self.counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0}
@@ -258,8 +275,10 @@ class SDPCAgent(RemoteStep):
         from .distributed import Message
 
         p = self._own
-        vals = (*p.z_tilde.tolist(), *p.positions.ravel().tolist(), *p.variances.ravel().tolist(), p.radius)
-        return [Message(self.index, BROADCAST, step, step, vals)]
+        cached = getattr(self, "_own_msg", None)
+        vec = cached[1] if cached is not None and cached[0] is p else np.concatenate(
+            [p.z_tilde, p.positions.ravel(), p.variances.ravel(), [p.radius]])
+        return [Message(self.index, BROADCAST, step, step, tuple(vec.tolist()))]
 
     def initial_outbox(self) -> list:
         return self._broadcast(-1)
@@ -284,6 +303,8 @@ class SDPCAgent(RemoteStep):
         """A plan's positions and variances for t..t+N-1, shifted by its age (the last entry held)."""
         N = self.design.N
         shift = self.t - plan.sent                     # 1 for a plan sent last step
+        if shift == 1:
+            return plan.positions[1:N + 1], plan.variances[1:N + 1]
         idx = np.minimum(np.arange(shift, shift + N), N)
         return plan.positions[idx], plan.variances[idx]
 
@@ -316,7 +337,8 @@ class SDPCAgent(RemoteStep):
             nt = tight_q.shape[0]
             ne = d.n                                  # rows 0..n-1: the terminal equality
             if nt:
-                b[ne:ne + nt] -= np.sqrt(np.maximum(tight_q @ Xt + tight_s, 0.0)) * tight_f
+                b[ne:ne + nt] -= (self._tight_s1 if Xt is self._zero_tri and tight_s is self._tight_s
+                                  else np.sqrt(np.maximum(tight_q @ Xt + tight_s, 0.0)) * tight_f)
             if np.max(G[ne:] @ free - b[ne:]) <= 0:
                 sol = (free, bound)            # the relaxation's optimum is admissible: it is the optimum
             else:
@@ -349,9 +371,10 @@ class SDPCAgent(RemoteStep):
     def _record(self, theta, x0, Xt) -> None:
         """The plan this step broadcasts: z~, the mean positions and the output variances over t..t+N."""
         d = self.design
-        positions = (self._pos_G_flat @ theta + self._pos_G0_flat @ x0).reshape(d.N + 1, 2)
-        variances = (self._zq @ Xt + self._zs).reshape(d.N + 1, 3)
-        self._own = Plan(theta[self._nv:].copy(), positions, variances, d.radius, self.t)
+        vec = self._msg_th @ theta + self._msg_x @ x0 + self._msg_q @ Xt + self._msg_c
+        L1 = 2 + 2 * (d.N + 1)
+        self._own = Plan(vec[:2], vec[2:L1].reshape(d.N + 1, 2), vec[L1:-1].reshape(d.N + 1, 3), d.radius, self.t)
+        self._own_msg = (self._own, vec)
 
     def _next_packed(self, packed) -> np.ndarray:
         """pack(F X F' + B_w W B_w') (8.13), as one affine map of pack(X)."""
@@ -387,15 +410,23 @@ class SDPCAgent(RemoteStep):
         if nb:
             # every neighbour's plan at once: values (nb, L), windows shifted by each plan's age
             V = np.array([v for v, _ in self._heard.values()])
-            sent = np.fromiter((st for _, st in self._heard.values()), dtype=float, count=nb)
-            ids = np.fromiter(self._heard.keys(), dtype=float, count=nb)
             L2 = 2 + 2 * (N + 1)
-            idx = np.minimum((self.t - sent)[:, None] + self._ks[None, :], N).astype(int)
-            rows_ = np.arange(nb)[:, None]
-            centres[no:] = V[:, 2:L2].reshape(nb, N + 1, 2)[rows_, idx]
-            var_o[no:] = V[:, L2:-1].reshape(nb, N + 1, 3)[rows_, idx]
+            last = self.t - 1
+            if all(st == last for _, st in self._heard.values()):   # all plans from last step: entries 1..N
+                centres[no:] = V[:, 2:L2].reshape(nb, N + 1, 2)[:, 1:]
+                var_o[no:] = V[:, L2:-1].reshape(nb, N + 1, 3)[:, 1:]
+            else:
+                sent = np.fromiter((st for _, st in self._heard.values()), dtype=float, count=nb)
+                idx = np.minimum((self.t - sent)[:, None] + self._ks[None, :], N).astype(int)
+                rows_ = np.arange(nb)[:, None]
+                centres[no:] = V[:, 2:L2].reshape(nb, N + 1, 2)[rows_, idx]
+                var_o[no:] = V[:, L2:-1].reshape(nb, N + 1, 3)[rows_, idx]
             tilde[no:] = V[:, :2]
-            sign[no:] = np.where(self.index < ids, 1.0, -1.0)
+            keys = tuple(self._heard)
+            if keys != self._sign_for:                # the lower index orients a pair's faces: cached per set
+                self._sign_cache = np.array([1.0 if self.index < j else -1.0 for j in keys])
+                self._sign_for = keys
+            sign[no:] = self._sign_cache
             dist[no:] = d.radius + V[:, -1]
         s3 = sign[:, None, None]
         proj = own_pos @ H.T                                                                 # (N, r)
@@ -416,7 +447,8 @@ class SDPCAgent(RemoteStep):
         az = sign[:, None] * H[lt]
         bz = az @ zt - share * dt.max(axis=1) + ROW_MARGIN
         # the same rows in position space, a' z_bar_k >= b (k = 1..N-1) and a' z~ >= b, for the optimised variant
-        self._avoid = (sign[:, None, None] * H[best], bvals, az, bz)
+        if self.KEEPS_AVOIDANCE_ROWS:
+            self._avoid = (sign[:, None, None] * H[best], bvals, az, bz)
         # into the buffers: [terminal equality (8.39); fixed rows; horizon rows k = 1..N-1; rows on z~]
         r0 = self._r_fixed
         r1 = r0 + o * (N - 1)
@@ -462,9 +494,9 @@ class SDPCAgent(RemoteStep):
 
     def _equality_optimum(self, x0, Xt, goal):
         """The minimiser of (8.48) with the terminal equality (8.39) only, and its value (J_m + J_v)."""
-        theta = self._Lx @ x0 + self._Lg @ goal
-        f = self._Fx @ x0 + self._Fg @ goal
-        val = 0.5 * theta @ self._H @ theta + f @ theta + x0 @ self._Yx @ x0 + goal @ self.design.T @ goal
+        tf = self._LF_x @ x0 + self._LF_g @ goal          # theta and f of the QP in one product each
+        theta, f = tf[:self._nth], tf[self._nth:]
+        val = 0.5 * theta @ (self._H @ theta) + f @ theta + x0 @ (self._Yx @ x0) + goal @ (self.design.T @ goal)
         return theta, float(val + self._lam @ Xt + self._c0)
 
     def _solve(self, G, b, x0, Xt, goal):
@@ -516,6 +548,7 @@ class SDPCOptimisedAgent(SDPCAgent):
     """
 
     method = "dpsmpc-tracking-optimised"
+    KEEPS_AVOIDANCE_ROWS = True
 
     def __init__(self, design: SDPCAgentDesign, start, setpoints, memory: int | None = None, max_others: int = 4):
         self.max_others = int(max_others)

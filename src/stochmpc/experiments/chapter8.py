@@ -232,7 +232,7 @@ def exp_fleets(ctx: Context) -> dict:
     losses = (0.0, 0.05, 0.2)
     rates, cis = [], []
     for q in losses:
-        r = _fleet_runs(ctx, 8, ctx.runs(30, 4), message_loss=q)
+        r = _fleet_runs(ctx, 8, ctx.runs(120, 4), message_loss=q)
         any_c = r.document["runs_with_any_collision"]
         rates.append(any_c["rate"])
         cis.append(any_c["ci95"])
