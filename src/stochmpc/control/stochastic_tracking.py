@@ -35,6 +35,7 @@ ROW_TOL = 1e-6        # DAQP's primal tolerance: a plan may miss a row by this m
 ROW_MARGIN = 2e-6     # coupling rows are asked with this margin, so that the plan they produce, missed by at most
                       # ROW_TOL, still leaves delta >= 0 next step: round-off cannot accumulate into infeasibility
 EQUALITY = 5          # DAQP sense: active and immutable (an equality row)
+STALE_SHARE = 0.0     # the share of (8.38)'s slack taken against a neighbour heard only through an older plan
 
 
 class Plan(NamedTuple):
@@ -415,12 +416,16 @@ class SDPCAgent(RemoteStep):
             if all(st == last for _, st in self._heard.values()):   # all plans from last step: entries 1..N
                 centres[no:] = V[:, 2:L2].reshape(nb, N + 1, 2)[:, 1:]
                 var_o[no:] = V[:, L2:-1].reshape(nb, N + 1, 3)[:, 1:]
+                share[no:] = 0.5
             else:
                 sent = np.fromiter((st for _, st in self._heard.values()), dtype=float, count=nb)
                 idx = np.minimum((self.t - sent)[:, None] + self._ks[None, :], N).astype(int)
                 rows_ = np.arange(nb)[:, None]
                 centres[no:] = V[:, 2:L2].reshape(nb, N + 1, 2)[rows_, idx]
                 var_o[no:] = V[:, L2:-1].reshape(nb, N + 1, 3)[rows_, idx]
+                # a neighbour whose newest plan was lost planned against our newest, we against its older one: the
+                # two halves of (8.38) no longer add up, so we take none of the slack until we hear it again
+                share[no:] = np.where(sent == last, 0.5, STALE_SHARE)
             tilde[no:] = V[:, :2]
             keys = tuple(self._heard)
             if keys != self._sign_for:                # the lower index orients a pair's faces: cached per set
@@ -436,7 +441,10 @@ class SDPCAgent(RemoteStep):
         dbest = delta.max(axis=2)
         # a' (z_k - z_{k|t-1}) >= -share delta with a = sign h: rows -a' z_k <= -(a' z_{k|t-1} - share delta)
         ks = self._ks[None, :]
-        bvals = sign[:, None] * proj[ks, best] - share[:, None] * dbest + ROW_MARGIN
+        # the margin is asked only out of the share's own slack: a row never asks more than the previous plan gave,
+        # so the shifted previous plan stays admissible when the share is (nearly) zero
+        slack = share[:, None] * dbest
+        bvals = sign[:, None] * proj[ks, best] - slack + np.clip(slack, 0.0, ROW_MARGIN)
         Gk = s3 * self._face_G[best, ks]                                                     # (o, N, nth)
         G0k = s3 * self._face_G0[best, ks]
         first_a = -G0k[:, 0]                                                                 # k = 0: on x_bar_t

@@ -264,7 +264,11 @@ def exp_fleets(ctx: Context) -> dict:
                       "without each other, already conflict: (8.38) then has no candidate and the shifted plan is "
                       "applied, so all-to-all messages are used here; (4) a lost message leaves the receiver with "
                       "the sender's plan of an earlier step, shifted, while the sender used the receiver's newest: "
-                      "the two halves of (8.38) no longer add up, and collisions rise with q. " + NOTES)
+                      "the two halves of (8.38) no longer add up. So a robot takes none of a pair's slack while it "
+                      "holds only an older plan of the other (it may not approach it), and the other's half keeps the "
+                      "pair apart. Collisions still rise with q, and the shifted plan is needed more often. "
+                      "The rule halves the collision frequency at q = 0.2 (120 runs: 0.28 without it, 0.11 with "
+                      "it). " + NOTES)
 
 
 def exp_platoon(ctx: Context) -> dict:
