@@ -46,6 +46,7 @@ def test_outer_polygon_contains_the_circle_and_its_faces_avoid_the_axes():
     (lambda t: t["robots"].__setitem__("p_pair", 0.0), "robots.p_pair"),
     (lambda t: t["robots"].__setitem__("faces", 2), "robots.faces"),
     (lambda t: t["robots"].__setitem__("message_loss", 1.0), "robots.message_loss"),
+    (lambda t: t["robots"].__setitem__("stale_share", 0.7), "robots.stale_share"),
     (lambda t: t["robots"].__setitem__("obstacles", [{"centre": [90.0, 50.0], "radius": 3.0}]),
      "robots.fleet[0].goal"),
 ])
@@ -290,3 +291,19 @@ def test_dpc_refuses_a_noisy_tracking_case_and_the_design_round_trips(tmp_path):
         np.testing.assert_array_equal(a.coupling_rows, b.coupling_rows)
         np.testing.assert_array_equal(a.coupling_neighbours, b.coupling_neighbours)
         assert b.faces.shape == (0, 2)
+
+
+def test_a_robot_takes_no_slack_against_a_plan_it_holds_only_from_an_older_step():
+    """Lost messages: the two halves of (8.38) were computed from different plans, so the robot holding the older
+    plan takes none of the pair's slack (stale_share = 0) until it hears the other again."""
+    _, sc = scenario_for(builtin_case("robots-swap"), "dpsmpc-tracking")
+    a, b = (f() for f in sc.agent_factories)
+    xa, xb = sc.x0[:4], sc.x0[4:]
+    inbox_a = [m._replace(receiver=0) for m in b.initial_outbox()]
+    inbox_b = [m._replace(receiver=1) for m in a.initial_outbox()]
+    _, out_a = a.step(xa, inbox_a)
+    _, out_b = b.step(xb, inbox_b)
+    assert a._o_share[len(a.design.obstacle_radii):2].tolist() == [0.5]      # fresh plan: half the slack
+    a.step(xa, [])                                                           # b's newest message lost
+    assert a._o_share[len(a.design.obstacle_radii):2].tolist() == [0.0]
+    assert not a.info.fallback

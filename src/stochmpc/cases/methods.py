@@ -301,7 +301,8 @@ def _build_dpsmpc_tracking(case):
         factories = tuple(partial(SDPCOptimisedAgent, a, x0[i], spec.setpoints[i], None, max(others, 1))
                           for i, a in enumerate(design.agents))
     else:
-        factories = tuple(partial(SDPCAgent, a, x0[i], spec.setpoints[i]) for i, a in enumerate(design.agents))
+        factories = tuple(partial(SDPCAgent, a, x0[i], spec.setpoints[i], None, fo["stale_share"])
+                          for i, a in enumerate(design.agents))
     return design, factories
 
 

@@ -19,7 +19,7 @@ AGENT_KEYS = {"name", "A", "B", "C", "Cz", "Dz", "E", "x_lower", "x_upper", "u_l
               "W"}
 ROBOT_KEYS = {"area", "tau", "radius", "v_max", "a_max", "substeps", "v_min", "goal_tolerance", "deadlock_window_s",
               "deadlock_motion", "fleet", "pair_rotation", "plant", "noise", "u_max", "p_input", "p_pair", "faces",
-              "comm_range", "message_loss", "obstacles", "p_obstacle", "circle", "point", "margin"}
+              "comm_range", "message_loss", "obstacles", "p_obstacle", "circle", "point", "margin", "stale_share"}
 FLEET_KEYS = {"name", "start", "goal", "heading", "radius", "setpoints"}
 CIRCLE_KEYS = {"robots", "radius", "centre"}
 DESIGN_KEYS = ("T", "gamma", "epsilon", "reference_weight", "z_fraction", "terminal_share", "gain_R")
@@ -282,7 +282,11 @@ def _parse_robots(r) -> TrackingSpec:
                                  else as_scalar("robots.comm_range", r["comm_range"], positive=True)),
                   "message_loss": as_scalar("robots.message_loss", r.get("message_loss", 0.0), nonnegative=True),
                   "obstacles": obstacles, "radii": [max(radii[n], 0.0) if not point else 0.0 for n in names],
-                  "margin": as_scalar("robots.margin", r.get("margin", 0.0), nonnegative=True)}
+                  "margin": as_scalar("robots.margin", r.get("margin", 0.0), nonnegative=True),
+                  "stale_share": as_scalar("robots.stale_share", r.get("stale_share", 0.0), nonnegative=True)}
+    if fleet_opts["stale_share"] > 0.5:
+        raise InputError("robots.stale_share", "the share of a pair's slack taken against an older plan lies in "
+                         f"[0, 0.5] (0.5: as if the plan were new), got {fleet_opts['stale_share']:g}")
     if fleet_opts["message_loss"] >= 1:
         raise InputError("robots.message_loss", "a probability of losing a message must lie in [0, 1)")
     for key in ("p_input", "p_pair", "p_obstacle"):

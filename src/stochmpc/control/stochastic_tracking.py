@@ -35,7 +35,6 @@ ROW_TOL = 1e-6        # DAQP's primal tolerance: a plan may miss a row by this m
 ROW_MARGIN = 2e-6     # coupling rows are asked with this margin, so that the plan they produce, missed by at most
                       # ROW_TOL, still leaves delta >= 0 next step: round-off cannot accumulate into infeasibility
 EQUALITY = 5          # DAQP sense: active and immutable (an equality row)
-STALE_SHARE = 0.0     # the share of (8.38)'s slack taken against a neighbour heard only through an older plan
 
 
 class Plan(NamedTuple):
@@ -77,14 +76,19 @@ class SDPCAgent(RemoteStep):
         z_G^[i], piecewise constant.
     memory : int
         Steps a neighbour's last plan is used (shifted) when its message is lost.
+    stale_share : float
+        The share of a pair's slack (8.38) taken against a neighbour heard only through an older plan (its newest
+        message lost): 0 (default) takes none, 0.5 treats the older plan as new.
     """
 
     method = "dpsmpc-tracking"
     measures = "state"
     KEEPS_AVOIDANCE_ROWS = False      # the optimised variant reads them in position space
 
-    def __init__(self, design: SDPCAgentDesign, start, setpoints, memory: int | None = None):
+    def __init__(self, design: SDPCAgentDesign, start, setpoints, memory: int | None = None,
+                 stale_share: float = 0.0):
         self.design = accept_design(design, SDPCAgentDesign, "stochmpc.design.stochastic_tracking")
+        self.stale_share = float(stale_share)
         self.index, self.name = design.index, design.name
         self._x0 = np.asarray(start, dtype=float)
         self._setpoints = SetpointSchedule(setpoints, design.C.shape[0], f"robot {self.name!r}")
@@ -425,7 +429,7 @@ class SDPCAgent(RemoteStep):
                 var_o[no:] = V[:, L2:-1].reshape(nb, N + 1, 3)[rows_, idx]
                 # a neighbour whose newest plan was lost planned against our newest, we against its older one: the
                 # two halves of (8.38) no longer add up, so we take none of the slack until we hear it again
-                share[no:] = np.where(sent == last, 0.5, STALE_SHARE)
+                share[no:] = np.where(sent == last, 0.5, self.stale_share)
             tilde[no:] = V[:, :2]
             keys = tuple(self._heard)
             if keys != self._sign_for:                # the lower index orients a pair's faces: cached per set

@@ -237,7 +237,13 @@ def exp_fleets(ctx: Context) -> dict:
         rates.append(any_c["rate"])
         cis.append(any_c["ci95"])
         rows.append(row("runs with any collision", any_c["rate"], None, method="dpsmpc-tracking", ci=any_c["ci95"],
-                        robots=8, message_loss=q))
+                        robots=8, message_loss=q, stale_share=0.0))
+        rows.append(row("fallback steps (shifted plan)", r.document["fallback_steps"], None, method="dpsmpc-tracking",
+                        robots=8, message_loss=q, stale_share=0.0))
+    plain = _fleet_runs(ctx, 8, ctx.runs(120, 4), message_loss=0.2, stale_share=0.5)   # an older plan taken as new
+    rows.append(row("runs with any collision", plain.document["runs_with_any_collision"]["rate"], None,
+                    method="dpsmpc-tracking", ci=plain.document["runs_with_any_collision"]["ci95"], robots=8,
+                    message_loss=0.2, stale_share=0.5))
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     axes[0].loglog(sizes, net_ms, "o-")
     axes[0].set_xlabel("robots")
@@ -266,9 +272,8 @@ def exp_fleets(ctx: Context) -> dict:
                       "the sender's plan of an earlier step, shifted, while the sender used the receiver's newest: "
                       "the two halves of (8.38) no longer add up. So a robot takes none of a pair's slack while it "
                       "holds only an older plan of the other (it may not approach it), and the other's half keeps the "
-                      "pair apart. Collisions still rise with q, and the shifted plan is needed more often. "
-                      "The rule halves the collision frequency at q = 0.2 (120 runs: 0.28 without it, 0.11 with "
-                      "it). " + NOTES)
+                      "pair apart. Collisions still rise with q, and the shifted plan is needed more often. The rows "
+                      "with stale_share = 0.5 show the same swap when the older plan is taken as new. " + NOTES)
 
 
 def exp_platoon(ctx: Context) -> dict:
