@@ -267,6 +267,7 @@ class SDPCAgent(RemoteStep):
         self._own = Plan(z0.copy(), np.tile(z0, (N + 1, 1)), zvar.copy(), d.radius, -1)
         self._heard = {}
         self._sign_for = None
+        self._own_msg = None          # (the plan, its broadcast vector) once a step has planned
         self._cap = -1
         self._allocate(len(d.obstacle_radii) + 1)
         self.counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0}
@@ -280,7 +281,7 @@ class SDPCAgent(RemoteStep):
         from .distributed import Message
 
         p = self._own
-        cached = getattr(self, "_own_msg", None)
+        cached = self._own_msg
         vec = cached[1] if cached is not None and cached[0] is p else np.concatenate(
             [p.z_tilde, p.positions.ravel(), p.variances.ravel(), [p.radius]])
         return [Message(self.index, BROADCAST, step, step, tuple(vec.tolist()))]
