@@ -157,14 +157,19 @@ def test_same_seed_same_document_whatever_the_workers_and_losses_are_drawn_from_
     assert l1["cost_mean"] == l2["cost_mean"]
 
 
-def test_agents_as_dask_actors_give_the_identical_document():
+@pytest.mark.parametrize("name, keys", [
+    ("robots-swap", ("constraints", "collisions", "cost_mean", "messages_per_step")),
+    # the general case of §8.1-8.2 scales out like the robots
+    ("platoon-4", ("constraints", "cost_mean", "messages_per_step", "message_floats_per_step", "strategy_counts")),
+])
+def test_agents_as_dask_actors_give_the_identical_document(name, keys):
     distributed = pytest.importorskip("distributed")
-    case = builtin_case("robots-swap")
+    case = builtin_case(name)
     local = run_case(case, "dpsmpc-tracking", runs=1, steps=30).document
     with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cl, \
             distributed.Client(cl) as client:
         remote = run_case(case, "dpsmpc-tracking", runs=1, steps=30, agents_on_dask=client).document
-    for key in ("constraints", "collisions", "cost_mean", "messages_per_step"):
+    for key in keys:
         assert local[key] == remote[key]
 
 
@@ -307,14 +312,3 @@ def test_a_robot_takes_no_slack_against_a_plan_it_holds_only_from_an_older_step(
     a.step(xa, [])                                                           # b's newest message lost
     assert a._o_share[len(a.design.obstacle_radii):2].tolist() == [0.0]
     assert not a.info.fallback
-
-
-def test_platoon_agents_as_dask_actors_give_the_identical_document():
-    distributed = pytest.importorskip("distributed")
-    case = builtin_case("platoon-4")
-    local = run_case(case, "dpsmpc-tracking", runs=1, steps=30).document
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cl, \
-            distributed.Client(cl) as client:
-        remote = run_case(case, "dpsmpc-tracking", runs=1, steps=30, agents_on_dask=client).document
-    for key in ("constraints", "cost_mean", "messages_per_step", "message_floats_per_step", "strategy_counts"):
-        assert local[key] == remote[key]
