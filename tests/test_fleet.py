@@ -142,6 +142,27 @@ def test_an_agent_refuses_messages_not_meant_for_it():
         agent.step(sc.x0[:4], [agent.initial_outbox()[0]._replace(receiver=0)])
 
 
+def test_a_broadcast_is_plain_numbers_that_survive_json_and_pickle_and_cannot_be_altered_in_place():
+    import json
+    import pickle
+
+    _, sc = scenario_for(builtin_case("robots-swap"), "dpsmpc-tracking", steps=5)
+    msg = sc.agent_factories[0]().initial_outbox()[0]
+    values = msg.values
+    assert isinstance(values, tuple) and all(type(v) is float for v in values)
+    assert json.loads(json.dumps(msg.to_dict()))["values"] == list(values)
+    back = pickle.loads(pickle.dumps(msg))
+    assert back == msg and np.array_equal(back.values.array, np.array(values))
+    with pytest.raises(ValueError):
+        values.array[0] = 1.0          # a receiver reads the sender's array; nobody may write into it
+    # a message built by hand from plain floats is read the same way
+    agent = sc.agent_factories[1]()
+    u_plain, _ = agent.step(sc.x0[4:], [msg._replace(receiver=1, values=tuple(values))])
+    agent2 = sc.agent_factories[1]()
+    u_numbers, _ = agent2.step(sc.x0[4:], [msg._replace(receiver=1)])
+    assert np.array_equal(u_plain, u_numbers)
+
+
 def test_same_seed_same_document_whatever_the_workers_and_losses_are_drawn_from_the_seed():
     case = builtin_case("fleet-swap-8")
     t = builtin_table("fleet-swap-8")

@@ -34,6 +34,31 @@ ROW_TOL = 1e-6      # the solvers' feasibility tolerance: a shifted plan is admi
 FREE_MARGIN = 1e-9  # the unconstrained S1 optimum is taken only strictly inside every row (no near-active row)
 
 
+class Numbers(tuple):
+    """A message's numbers: a tuple of plain floats that also carries them as a read-only float64 array.
+
+    A broadcast goes to every robot in range; each receiver reads ``array`` instead of converting the same floats
+    one by one again (31 plans of 58 numbers: about 40 us per robot and step). Equal, hashable and
+    JSON-serialisable as the tuple it is; pickled as that tuple (the array is rebuilt on arrival).
+    """
+
+    def __new__(cls, values):
+        arr = np.array(values, dtype=float)
+        arr.flags.writeable = False
+        obj = super().__new__(cls, arr.tolist())
+        obj.array = arr
+        return obj
+
+    def __reduce__(self):
+        return (Numbers, (tuple(self),))
+
+
+def numbers_of(values) -> np.ndarray:
+    """The float64 array of a message's values (no copy for :class:`Numbers`)."""
+    arr = getattr(values, "array", None)
+    return arr if arr is not None else np.asarray(values, dtype=float)
+
+
 class Message(NamedTuple):
     """A message: plain numbers, JSON-serialisable with ``_asdict()``.
 

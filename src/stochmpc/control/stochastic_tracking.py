@@ -28,6 +28,7 @@ import numpy as np
 from .._checks import InputError
 from ..design.stochastic_tracking import SDPCAgentDesign
 from .base import InfeasibleStart, RemoteStep, SetpointSchedule, StepInfo, accept_design, adopt_offline
+from .distributed import Message, Numbers, numbers_of
 from .qp import prediction_matrices
 
 BROADCAST = -1        # receiver of a broadcast message: whoever is in range
@@ -223,6 +224,12 @@ class SDPCAgent(RemoteStep):
         else:
             self._face_G, self._face_G0 = np.zeros((0, N + 1, nth)), np.zeros((0, N + 1, n))
         self._ks = np.arange(N)
+        # the same tables for both orientations, flat: row (face + r [sign -1]) (N + 1) + k; and -G0 for k = 0
+        r_ = self._face_G.shape[0]
+        self._face_G_signed = np.concatenate([self._face_G, -self._face_G]).reshape(-1, nth)
+        self._face_G0_signed = np.concatenate([self._face_G0, -self._face_G0]).reshape(-1, n)
+        self._face_G0_neg = -self._face_G0_signed
+        self._kr = self._ks * r_                          # (k, face) -> k r + face in the (N, r) projections
         self._pos_G_flat = self._pos_G.reshape(-1, nth)
         self._pos_G0_flat = self._pos_G0.reshape(-1, n)
         if p == 2:
@@ -278,13 +285,11 @@ class SDPCAgent(RemoteStep):
 
     # ------------------------------------------------------------------ messages
     def _broadcast(self, step: int) -> list:
-        from .distributed import Message
-
         p = self._own
         cached = self._own_msg
         vec = cached[1] if cached is not None and cached[0] is p else np.concatenate(
             [p.z_tilde, p.positions.ravel(), p.variances.ravel(), [p.radius]])
-        return [Message(self.index, BROADCAST, step, step, tuple(vec.tolist()))]
+        return [Message(self.index, BROADCAST, step, step, Numbers(vec))]
 
     def initial_outbox(self) -> list:
         return self._broadcast(-1)
@@ -300,10 +305,12 @@ class SDPCAgent(RemoteStep):
                 raise InputError("inbox", f"robot {self.name!r} at step {self.t} got a message of step {msg.step}")
             if len(msg.values) != 2 + 5 * (N + 1) + 1:
                 raise InputError("inbox", f"robot {self.name!r} got a plan of {len(msg.values)} numbers")
-            self._heard[msg.sender] = (msg.values, msg.step)
+            self._heard[msg.sender] = (numbers_of(msg.values), msg.step)
         stale = [j for j, (_, sent) in self._heard.items() if self.t - 1 - sent > self.memory]
         for j in stale:
             del self._heard[j]
+        # every message carries step t - 1 (checked above): all plans are fresh when every robot heard spoke now
+        self._all_fresh = len({msg.sender for msg in inbox}) == len(self._heard)
 
     def _window(self, plan: Plan) -> tuple[np.ndarray, np.ndarray]:
         """A plan's positions and variances for t..t+N-1, shifted by its age (the last entry held)."""
@@ -418,7 +425,7 @@ class SDPCAgent(RemoteStep):
             V = np.array([v for v, _ in self._heard.values()])
             L2 = 2 + 2 * (N + 1)
             last = self.t - 1
-            if all(st == last for _, st in self._heard.values()):   # all plans from last step: entries 1..N
+            if self._all_fresh:                                      # all plans from last step: entries 1..N
                 centres[no:] = V[:, 2:L2].reshape(nb, N + 1, 2)[:, 1:]
                 var_o[no:] = V[:, L2:-1].reshape(nb, N + 1, 3)[:, 1:]
                 share[no:] = 0.5
@@ -435,24 +442,28 @@ class SDPCAgent(RemoteStep):
             keys = tuple(self._heard)
             if keys != self._sign_for:                # the lower index orients a pair's faces: cached per set
                 self._sign_cache = np.array([1.0 if self.index < j else -1.0 for j in keys])
+                self._flip_cache = np.where(self._sign_cache < 0, d.faces.shape[0], 0).astype(np.intp)
                 self._sign_for = keys
             sign[no:] = self._sign_cache
+            self._o_flip[no:o] = self._flip_cache
             dist[no:] = d.radius + V[:, -1]
         s3 = sign[:, None, None]
         proj = own_pos @ H.T                                                                 # (N, r)
         delta = s3 * (proj[None] - centres @ H.T) - dist[:, None, None] \
             - np.sqrt(np.maximum((own_var[None] + var_o) @ self._face_q, 0)) * f[:, None, None]   # (8.30), (8.36)
         best = np.argmax(delta, axis=2)                                                      # (8.31), (8.37)
-        dbest = delta.max(axis=2)
+        # every gather below is one flat take: (other, k, face) -> index, the orientation's sign folded into
+        # the signed face tables built once
+        dbest = delta.ravel().take(best.ravel() + self._cell[:o * N]).reshape(o, N)
         # a' (z_k - z_{k|t-1}) >= -share delta with a = sign h: rows -a' z_k <= -(a' z_{k|t-1} - share delta)
-        ks = self._ks[None, :]
         # the margin is asked only out of the share's own slack: a row never asks more than the previous plan gave,
         # so the shifted previous plan stays admissible when the share is (nearly) zero
         slack = share[:, None] * dbest
-        bvals = sign[:, None] * proj[ks, best] - slack + np.clip(slack, 0.0, ROW_MARGIN)
-        Gk = s3 * self._face_G[best, ks]                                                     # (o, N, nth)
-        G0k = s3 * self._face_G0[best, ks]
-        first_a = -G0k[:, 0]                                                                 # k = 0: on x_bar_t
+        bvals = sign[:, None] * proj.ravel().take(best + self._kr) - slack + np.minimum(np.maximum(slack, 0.0),
+                                                                                         ROW_MARGIN)
+        face = best + self._o_flip[:o, None]                # the face in the signed tables (r.. 2r-1: sign -1)
+        tab = face * (N + 1) + self._ks                     # (o, N) rows of the signed (face, k) tables
+        first_a = self._face_G0_neg.take(tab[:, 0], axis=0)                                  # k = 0: on x_bar_t
         first_b = bvals[:, 0] - ROW_MARGIN            # x_bar_t is not a decision: no margin to ask of it
         # the rows on z~ with the steady-state variance (8.42)-(8.47)
         dt = sign[:, None] * ((zt - tilde) @ H.T) - dist[:, None] - zbar_f
@@ -461,13 +472,14 @@ class SDPCAgent(RemoteStep):
         bz = az @ zt - share * dt.max(axis=1) + ROW_MARGIN
         # the same rows in position space, a' z_bar_k >= b (k = 1..N-1) and a' z~ >= b, for the optimised variant
         if self.KEEPS_AVOIDANCE_ROWS:
-            self._avoid = (sign[:, None, None] * H[best], bvals, az, bz)
+            self._avoid = (s3 * H[best], bvals, az, bz)
         # into the buffers: [terminal equality (8.39); fixed rows; horizon rows k = 1..N-1; rows on z~]
         r0 = self._r_fixed
         r1 = r0 + o * (N - 1)
         r2 = r1 + o
-        self._Gb[r0:r1] = Gk[:, 1:].reshape(-1, self._nth)
-        self._G0b[r0:r1] = G0k[:, 1:].reshape(-1, d.n)
+        rows_k = tab[:, 1:].ravel()
+        self._face_G_signed.take(rows_k, axis=0, out=self._Gb[r0:r1])                       # (o (N - 1), nth)
+        self._face_G0_signed.take(rows_k, axis=0, out=self._G0b[r0:r1])
         self._bb[r0:r1] = -bvals[:, 1:].ravel()
         self._Gb[r1:r2, self._nv:] = -az
         self._bb[r1:r2] = -bz
@@ -495,6 +507,8 @@ class SDPCAgent(RemoteStep):
         self._o_tilde = np.zeros((others, 2))
         self._o_tilde[:no] = d.obstacles
         self._o_sign = np.ones(others)
+        self._o_flip = np.zeros(others, dtype=np.intp)         # r where the sign is -1: the signed tables' half
+        self._cell = np.arange(others * N) * r                 # (other, k) -> the first of its r faces, flat
         self._o_dist = np.zeros(others)
         self._o_dist[:no] = d.radius + d.obstacle_radii
         self._o_f = np.full(others, d.f_pair)
