@@ -208,6 +208,7 @@ class SDPCAgent(RemoteStep):
         self._fixed_G, self._fixed_G0, self._fixed_b = np.vstack(fixed_G), np.vstack(fixed_G0), np.concatenate(fixed_b)
         H = d.faces
         self._face_q = np.vstack([H[:, 0] ** 2, 2 * H[:, 0] * H[:, 1], H[:, 1] ** 2])        # (3, r)
+        self._HT = np.ascontiguousarray(H.T)
         self._zbar_pair = np.sqrt(np.maximum(2 * self._Zbar_packed @ self._face_q, 0))      # identical robots
         iu = _tri_index(n)
         E = np.zeros((len(iu[0]), len(iu[0])))
@@ -246,6 +247,7 @@ class SDPCAgent(RemoteStep):
             self._msg_c[L1:L2] = self._zs
             self._msg_c[-1] = d.radius
         self._sense = {}
+        self._lower = {}
         no = len(d.obstacle_radii)
         self._obs_sign = np.ones(no)
         self._obs_dist = d.radius + d.obstacle_radii
@@ -295,22 +297,25 @@ class SDPCAgent(RemoteStep):
         return self._broadcast(-1)
 
     def _read(self, inbox) -> None:
-        N = self.design.N
+        me, last, heard = self.index, self.t - 1, self._heard
+        size = 2 + 5 * (self.design.N + 1) + 1
         for msg in inbox:
-            if msg.receiver != self.index:
+            sender, values = msg.sender, msg.values
+            if msg.receiver != me:
                 raise InputError("inbox", f"robot {self.name!r} got a message addressed to agent {msg.receiver}")
-            if msg.sender == self.index:
+            if sender == me:
                 raise InputError("inbox", f"robot {self.name!r} got its own message")
-            if msg.step != self.t - 1:
+            if msg.step != last:
                 raise InputError("inbox", f"robot {self.name!r} at step {self.t} got a message of step {msg.step}")
-            if len(msg.values) != 2 + 5 * (N + 1) + 1:
-                raise InputError("inbox", f"robot {self.name!r} got a plan of {len(msg.values)} numbers")
-            self._heard[msg.sender] = (numbers_of(msg.values), msg.step)
-        stale = [j for j, (_, sent) in self._heard.items() if self.t - 1 - sent > self.memory]
-        for j in stale:
-            del self._heard[j]
+            if len(values) != size:
+                raise InputError("inbox", f"robot {self.name!r} got a plan of {len(values)} numbers")
+            heard[sender] = (numbers_of(values), last)
         # every message carries step t - 1 (checked above): all plans are fresh when every robot heard spoke now
-        self._all_fresh = len({msg.sender for msg in inbox}) == len(self._heard)
+        fresh = len({msg.sender for msg in inbox}) if inbox else 0
+        if fresh != len(heard):
+            for j in [j for j, (_, sent) in heard.items() if last - sent > self.memory]:
+                del heard[j]
+        self._all_fresh = fresh == len(heard)
 
     def _window(self, plan: Plan) -> tuple[np.ndarray, np.ndarray]:
         """A plan's positions and variances for t..t+N-1, shifted by its age (the last entry held)."""
@@ -338,12 +343,13 @@ class SDPCAgent(RemoteStep):
             theta, xb, Xp = self._plan
             candidates.append(("predict", self._pred.Ox[1] @ xb + self._pred.Gx[1] @ theta[:self._nv],
                                self._next_packed(Xp)))
-        threshold = first_b - (ROW_TOL + 1e-9 * float(np.abs(first_b).max())) if first_b.size else None
+        threshold = first_b - (ROW_TOL + 1e-9 * float(abs(first_b).max())) if first_b.size else None
+        at_goal = self._goal_terms(goal)          # the goal's share of theta*, f and the cost: once per step
         for name, x0, Xt in candidates:
             # the k = 0 coupling rows hold x_bar_t alone: conditions on the initialisation, not QP rows
             if threshold is not None and (first_a @ x0 < threshold).any():
                 continue
-            free, bound = self._equality_optimum(x0, Xt, goal)
+            free, bound, f, jx = self._equality_optimum(x0, Xt, at_goal)
             if best is not None and bound >= best[1]:
                 continue                       # not even its relaxation beats the candidate already found
             b = b0 - G0 @ x0
@@ -352,10 +358,10 @@ class SDPCAgent(RemoteStep):
             if nt:
                 b[ne:ne + nt] -= (self._tight_s1 if Xt is self._zero_tri and tight_s is self._tight_s
                                   else np.sqrt(np.maximum(tight_q @ Xt + tight_s, 0.0)) * tight_f)
-            if np.max(G[ne:] @ free - b[ne:]) <= 0:
+            if (G[ne:] @ free - b[ne:]).max() <= 0:
                 sol = (free, bound)            # the relaxation's optimum is admissible: it is the optimum
             else:
-                sol = self._solve(G, b, x0, Xt, goal)
+                sol = self._solve(G, b, x0, Xt, goal, f, jx + at_goal[2])
             if sol is not None and (best is None or sol[1] < best[1]):
                 best = (name, sol[1], sol[0], x0, Xt)
         if best is None:
@@ -448,9 +454,19 @@ class SDPCAgent(RemoteStep):
             self._o_flip[no:o] = self._flip_cache
             dist[no:] = d.radius + V[:, -1]
         s3 = sign[:, None, None]
-        proj = own_pos @ H.T                                                                 # (N, r)
-        delta = s3 * (proj[None] - centres @ H.T) - dist[:, None, None] \
-            - np.sqrt(np.maximum((own_var[None] + var_o) @ self._face_q, 0)) * f[:, None, None]   # (8.30), (8.36)
+        r = H.shape[0]
+        proj = own_pos @ self._HT                                                            # (N, r)
+        # (8.30), (8.36): sign h'(z_i - z_j) - (r_i + r_j) - f sqrt(h' (Z_i + Z_j) h), every other, k and face h;
+        # in place, as 2-D products (batched small matmuls cost twice as much)
+        delta = (centres.reshape(-1, 2) @ self._HT).reshape(o, N, r)
+        np.subtract(proj, delta, out=delta)
+        delta *= s3
+        delta -= dist[:, None, None]
+        spread = ((own_var[None] + var_o).reshape(-1, 3) @ self._face_q).reshape(o, N, r)
+        np.maximum(spread, 0.0, out=spread)
+        np.sqrt(spread, out=spread)
+        spread *= f[:, None, None]
+        delta -= spread
         best = np.argmax(delta, axis=2)                                                      # (8.31), (8.37)
         # every gather below is one flat take: (other, k, face) -> index, the orientation's sign folded into
         # the signed face tables built once
@@ -478,8 +494,9 @@ class SDPCAgent(RemoteStep):
         r1 = r0 + o * (N - 1)
         r2 = r1 + o
         rows_k = tab[:, 1:].ravel()
-        self._face_G_signed.take(rows_k, axis=0, out=self._Gb[r0:r1])                       # (o (N - 1), nth)
-        self._face_G0_signed.take(rows_k, axis=0, out=self._G0b[r0:r1])
+        # mode 'clip' writes straight into the buffer ('raise' buffers); the indices are in range by construction
+        self._face_G_signed.take(rows_k, axis=0, out=self._Gb[r0:r1], mode="clip")          # (o (N - 1), nth)
+        self._face_G0_signed.take(rows_k, axis=0, out=self._G0b[r0:r1], mode="clip")
         self._bb[r0:r1] = -bvals[:, 1:].ravel()
         self._Gb[r1:r2, self._nv:] = -az
         self._bb[r1:r2] = -bz
@@ -519,17 +536,25 @@ class SDPCAgent(RemoteStep):
         self._o_zbar_f[:no] = self._zbar_faces * d.f_obstacle
         del r
 
-    def _equality_optimum(self, x0, Xt, goal):
-        """The minimiser of (8.48) with the terminal equality (8.39) only, and its value (J_m + J_v)."""
-        tf = self._LF_x @ x0 + self._LF_g @ goal          # theta and f of the QP in one product each
-        theta, f = tf[:self._nth], tf[self._nth:]
-        val = 0.5 * theta @ (self._H @ theta) + f @ theta + x0 @ (self._Yx @ x0) + goal @ (self.design.T @ goal)
-        return theta, float(val + self._lam @ Xt + self._c0)
+    def _goal_terms(self, goal):
+        """(L_g goal | F_g goal, the set-point's share of theta* and f; goal' T goal), the same for both
+        initialisations of a step."""
+        return self._LF_g @ goal, goal, goal @ (self.design.T @ goal)
 
-    def _solve(self, G, b, x0, Xt, goal):
+    def _equality_optimum(self, x0, Xt, at_goal):
+        """The minimiser of (8.48) with the terminal equality (8.39) only, its value (J_m + J_v), the QP's linear
+        term f and x_bar_t' Y x_bar_t."""
+        tf = self._LF_x @ x0 + at_goal[0]                 # theta and f of the QP in one product each
+        theta, f = tf[:self._nth], tf[self._nth:]
+        jx = x0 @ (self._Yx @ x0)
+        val = 0.5 * theta @ (self._H @ theta) + f @ theta + jx + at_goal[2]
+        return theta, float(val + self._lam @ Xt + self._c0), f, jx
+
+    def _solve(self, G, b, x0, Xt, goal, f=None, constant=None):
         """The QP (8.48) for one initialisation: (theta, J_m + J_v) or None when it has no solution.
 
-        ``G`` starts with the n rows of the terminal equality (8.39); their right-hand side in ``b`` is exact."""
+        ``G`` starts with the n rows of the terminal equality (8.39); their right-hand side in ``b`` is exact.
+        ``f`` and ``constant`` (x_bar_t' Y x_bar_t + goal' T goal), when the caller has them, save two products."""
         d = self.design
         neq = d.n
         sense = self._sense.get(b.size)
@@ -537,18 +562,22 @@ class SDPCAgent(RemoteStep):
             sense = np.zeros(b.size, dtype=np.int32)
             sense[:neq] = EQUALITY
             self._sense[b.size] = sense
-        lower = np.full(b.size, -1e30)
+            self._lower[b.size] = np.full(b.size, -1e30)
+        lower = self._lower[b.size].copy()
         lower[:neq] = b[:neq]
-        f = self._Fx @ x0 + self._Fg @ goal
+        if f is None:
+            f = self._Fx @ x0 + self._Fg @ goal
         sol, fval, flag, _ = daqp.solve(self._H, f, G, b, lower, sense)
         if flag not in (1, 2):
             return None
         theta = np.asarray(sol)
         res = G @ theta - b
-        scale = 1e-6 * max(1.0, float(np.abs(b).max()))
-        if res.max() > scale or np.abs(res[:neq]).max() > scale:
+        scale = 1e-6 * max(1.0, float(abs(b).max()))
+        if res.max() > scale or abs(res[:neq]).max() > scale:
             return None
-        jm = float(fval + x0 @ self._Yx @ x0 + goal @ d.T @ goal)
+        if constant is None:
+            constant = x0 @ self._Yx @ x0 + goal @ d.T @ goal
+        jm = float(fval + constant)
         return theta, jm + float(self._lam @ Xt + self._c0)
 
     def plan(self) -> Plan:
