@@ -76,13 +76,16 @@ def _deliver(outboxes, positions, sc: FleetScenario, rng) -> tuple[list, int, in
     count = floats = 0
     d = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=2)
     lost = rng.random((M, M)) < sc.message_loss if sc.message_loss > 0 else np.zeros((M, M), dtype=bool)
+    heard = (d <= sc.comm_range) & ~lost.T          # heard[i, j]: robot i receives what j sent (lost[j, i])
+    np.fill_diagonal(heard, False)
     for j, out in enumerate(outboxes):
+        receivers = np.flatnonzero(heard[:, j]).tolist()
         for msg in out:
-            for i in range(M):
-                if i != j and d[i, j] <= sc.comm_range and not lost[j, i]:
-                    inboxes[i].append(msg._replace(receiver=i))
-                    count += 1
-                    floats += len(msg.values)
+            sender, step, time_, values = msg.sender, msg.step, msg.time, msg.values
+            for i in receivers:
+                inboxes[i].append(type(msg)(sender, i, step, time_, values))
+            count += len(receivers)
+            floats += len(receivers) * len(values)
     return inboxes, count, floats
 
 
