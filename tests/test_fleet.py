@@ -47,6 +47,9 @@ def test_outer_polygon_contains_the_circle_and_its_faces_avoid_the_axes():
     (lambda t: t["robots"].__setitem__("faces", 2), "robots.faces"),
     (lambda t: t["robots"].__setitem__("message_loss", 1.0), "robots.message_loss"),
     (lambda t: t["robots"].__setitem__("stale_share", 0.7), "robots.stale_share"),
+    (lambda t: t["robots"].__setitem__("swirl", 90.0), "robots.swirl"),
+    (lambda t: t["robots"].__setitem__("swirl", "right"), "robots.swirl"),
+    (lambda t: t["robots"].__setitem__("swirl_radius", -1.0), "robots.swirl_radius"),
     (lambda t: t["robots"].__setitem__("obstacles", [{"centre": [90.0, 50.0], "radius": 3.0}]),
      "robots.fleet[0].goal"),
 ])
@@ -333,3 +336,29 @@ def test_a_robot_takes_no_slack_against_a_plan_it_holds_only_from_an_older_step(
     a.step(xa, [])                                                           # b's newest message lost
     assert a._o_share[len(a.design.obstacle_radii):2].tolist() == [0.0]
     assert not a.info.fallback
+
+
+def test_swirl_turns_the_aim_clockwise_about_the_robot_and_aims_straight_near_the_goal():
+    t = builtin_table("robots-swap")
+    t["robots"]["swirl"] = 30.0
+    t["robots"]["swirl_radius"] = 5.0
+    _, sc = scenario_for(case_from_dict(t), "dpsmpc-tracking", steps=5)
+    agent = sc.agent_factories[0]()                  # r1, goal (90, 50)
+    x = np.array([10.0, 0.0, 50.0, 0.0])             # at (10, 50): the goal lies 80 straight ahead (+x)
+    aim = agent.aim(x)
+    assert np.allclose(aim, [10 + 80 * np.cos(np.radians(30)), 50 - 80 * np.sin(np.radians(30))])
+    assert np.allclose(agent.aim(np.array([86.0, 0.0, 50.0, 0.0])), [90.0, 50.0])    # within 5: the goal itself
+    plain = builtin_table("robots-swap")
+    _, sc0 = scenario_for(case_from_dict(plain), "dpsmpc-tracking", steps=5)
+    assert np.array_equal(sc0.agent_factories[0]().aim(x), [90.0, 50.0])
+
+
+@pytest.mark.slow
+def test_swirl_resolves_the_16_robot_jam_that_deadlocks_the_thesis_aim():
+    straight = run_case(builtin_case("fleet-swap-16"), "dpsmpc-tracking", runs=2, workers=1).document
+    t = builtin_table("fleet-swap-16")
+    t["robots"]["swirl"] = 30.0
+    turned = run_case(case_from_dict(t), "dpsmpc-tracking", runs=2, workers=1).document
+    assert straight["deadlocks"]["runs_with_deadlock"] == 2 and straight["all_goals_reached"] == 0.0
+    assert turned["deadlocks"]["runs_with_deadlock"] == 0 and turned["all_goals_reached"] == 1.0
+    assert turned["fallback_steps"] == 0

@@ -298,11 +298,11 @@ def _build_dpsmpc_tracking(case):
     x0 = spec.network.split(spec.x0)
     if o.get("gains", "fixed") == "optimised":          # (8.22): S2 as an SDP; room for every obstacle and robot
         others = len(fo["obstacles"]) + spec.network.M - 1
-        factories = tuple(partial(SDPCOptimisedAgent, a, x0[i], spec.setpoints[i], None, max(others, 1))
-                          for i, a in enumerate(design.agents))
+        factories = tuple(partial(SDPCOptimisedAgent, a, x0[i], spec.setpoints[i], None, max(others, 1),
+                                  fo["swirl"], fo["swirl_radius"]) for i, a in enumerate(design.agents))
     else:
-        factories = tuple(partial(SDPCAgent, a, x0[i], spec.setpoints[i], None, fo["stale_share"])
-                          for i, a in enumerate(design.agents))
+        factories = tuple(partial(SDPCAgent, a, x0[i], spec.setpoints[i], None, fo["stale_share"], fo["swirl"],
+                                  fo["swirl_radius"]) for i, a in enumerate(design.agents))
     return design, factories
 
 

@@ -19,7 +19,8 @@ AGENT_KEYS = {"name", "A", "B", "C", "Cz", "Dz", "E", "x_lower", "x_upper", "u_l
               "W"}
 ROBOT_KEYS = {"area", "tau", "radius", "v_max", "a_max", "substeps", "v_min", "goal_tolerance", "deadlock_window_s",
               "deadlock_motion", "fleet", "pair_rotation", "plant", "noise", "u_max", "p_input", "p_pair", "faces",
-              "comm_range", "message_loss", "obstacles", "p_obstacle", "circle", "point", "margin", "stale_share"}
+              "comm_range", "message_loss", "obstacles", "p_obstacle", "circle", "point", "margin", "stale_share",
+              "swirl", "swirl_radius"}
 FLEET_KEYS = {"name", "start", "goal", "heading", "radius", "setpoints"}
 CIRCLE_KEYS = {"robots", "radius", "centre"}
 DESIGN_KEYS = ("T", "gamma", "epsilon", "reference_weight", "z_fraction", "terminal_share", "gain_R")
@@ -283,7 +284,12 @@ def _parse_robots(r) -> TrackingSpec:
                   "message_loss": as_scalar("robots.message_loss", r.get("message_loss", 0.0), nonnegative=True),
                   "obstacles": obstacles, "radii": [max(radii[n], 0.0) if not point else 0.0 for n in names],
                   "margin": as_scalar("robots.margin", r.get("margin", 0.0), nonnegative=True),
-                  "stale_share": as_scalar("robots.stale_share", r.get("stale_share", 0.0), nonnegative=True)}
+                  "stale_share": as_scalar("robots.stale_share", r.get("stale_share", 0.0), nonnegative=True),
+                  "swirl": as_scalar("robots.swirl", r.get("swirl", 0.0)),
+                  "swirl_radius": as_scalar("robots.swirl_radius", r.get("swirl_radius", 10.0), nonnegative=True)}
+    if abs(fleet_opts["swirl"]) >= 90:
+        raise InputError("robots.swirl", "the right-hand rule's angle lies in (-90, 90) degrees (0: aim at the "
+                         f"set-point, as the thesis), got {fleet_opts['swirl']:g}")
     if fleet_opts["stale_share"] > 0.5:
         raise InputError("robots.stale_share", "the share of a pair's slack taken against an older plan lies in "
                          f"[0, 0.5] (0.5: as if the plan were new), got {fleet_opts['stale_share']:g}")

@@ -48,6 +48,18 @@ class Plan(NamedTuple):
     sent: int                  # step at which it was sent
 
 
+def _check_swirl(swirl, radius, outputs: int) -> tuple[float, float]:
+    """(swirl, swirl_radius) checked: |swirl| < 90 degrees, radius >= 0, and a turn needs positions in the plane."""
+    swirl, radius = float(swirl), float(radius)
+    if not np.isfinite(swirl) or abs(swirl) >= 90:
+        raise InputError("swirl", f"the right-hand rule's angle lies in (-90, 90) degrees, got {swirl:g}")
+    if not np.isfinite(radius) or radius < 0:
+        raise InputError("swirl_radius", f"must be >= 0, got {radius:g}")
+    if swirl and outputs != 2:
+        raise InputError("swirl", "turns the aim in the plane: it needs two outputs (a robot's position)")
+    return swirl, radius
+
+
 def _tri_index(n):
     return np.triu_indices(n)
 
@@ -80,6 +92,14 @@ class SDPCAgent(RemoteStep):
     stale_share : float
         The share of a pair's slack (8.38) taken against a neighbour heard only through an older plan (its newest
         message lost): 0 (default) takes none, 0.5 treats the older plan as new.
+    swirl : float
+        Beyond the thesis, a right-hand rule (degrees, |swirl| < 90; 0, the default, is the thesis' aim). Farther
+        than ``swirl_radius`` from its set-point the robot aims at the set-point turned clockwise by ``swirl``
+        about its own measured position, so that a crowd heading for one place turns about it instead of jamming
+        in it; within ``swirl_radius`` it aims at the set-point itself. Only the cost's target changes: every
+        row, and so every chance constraint and recursive feasibility, is that of (8.48).
+    swirl_radius : float
+        See ``swirl`` (in the units of the positions).
     """
 
     method = "dpsmpc-tracking"
@@ -87,9 +107,12 @@ class SDPCAgent(RemoteStep):
     KEEPS_AVOIDANCE_ROWS = False      # the optimised variant reads them in position space
 
     def __init__(self, design: SDPCAgentDesign, start, setpoints, memory: int | None = None,
-                 stale_share: float = 0.0):
+                 stale_share: float = 0.0, swirl: float = 0.0, swirl_radius: float = 10.0):
         self.design = accept_design(design, SDPCAgentDesign, "stochmpc.design.stochastic_tracking")
         self.stale_share = float(stale_share)
+        self.swirl, self.swirl_radius = _check_swirl(swirl, swirl_radius, design.C.shape[0])
+        b = np.radians(self.swirl)
+        self._turn = np.array([[np.cos(b), np.sin(b)], [-np.sin(b), np.cos(b)]])     # clockwise by swirl
         self.index, self.name = design.index, design.name
         self._x0 = np.asarray(start, dtype=float)
         self._setpoints = SetpointSchedule(setpoints, design.C.shape[0], f"robot {self.name!r}")
@@ -285,6 +308,17 @@ class SDPCAgent(RemoteStep):
         """z_G^[i] at step t."""
         return self._setpoints.at(t)
 
+    def aim(self, x: np.ndarray) -> np.ndarray:
+        """The target of this step's cost: the set-point, or with ``swirl`` the set-point turned about the robot."""
+        goal = self._setpoints.at(self.t)
+        if not self.swirl:
+            return goal
+        here = self.design.C @ x
+        ahead = goal - here
+        if ahead @ ahead <= self.swirl_radius ** 2:
+            return goal
+        return here + self._turn @ ahead
+
     # ------------------------------------------------------------------ messages
     def _broadcast(self, step: int) -> list:
         p = self._own
@@ -335,7 +369,7 @@ class SDPCAgent(RemoteStep):
             raise InputError("x", f"robot {self.name!r} measures {d.n} states, got shape {x.shape}")
         self._read(inbox)
         G, b0, G0, tight_q, tight_s, tight_f, first_a, first_b = self._rows()
-        goal = self.setpoint(self.t)
+        goal = self.aim(x)
         best = None
         info = StepInfo()
         candidates = [("reset", x, self._zero_tri)]
@@ -606,9 +640,10 @@ class SDPCOptimisedAgent(SDPCAgent):
     method = "dpsmpc-tracking-optimised"
     KEEPS_AVOIDANCE_ROWS = True
 
-    def __init__(self, design: SDPCAgentDesign, start, setpoints, memory: int | None = None, max_others: int = 4):
+    def __init__(self, design: SDPCAgentDesign, start, setpoints, memory: int | None = None, max_others: int = 4,
+                 swirl: float = 0.0, swirl_radius: float = 10.0):
         self.max_others = int(max_others)
-        super().__init__(design, start, setpoints, memory)
+        super().__init__(design, start, setpoints, memory, swirl=swirl, swirl_radius=swirl_radius)
         self._build_sdp()
 
     def _build_sdp(self) -> None:
@@ -722,7 +757,7 @@ class SDPCOptimisedAgent(SDPCAgent):
         # S1: the fixed-gain QP (X_t = 0: the gains of the first step do not matter)
         self._read(inbox)
         G, b0, G0, tq, ts, tf, fa, fb = self._rows()
-        goal = self.setpoint(self.t)
+        goal = self.aim(x)
         best = None
         if not (fb.size and np.any(fa @ x < fb - ROW_TOL - 1e-9 * float(np.abs(fb).max()))):
             b = b0 - G0 @ x

@@ -198,15 +198,43 @@ def _engaged(run, contact: float) -> tuple[int, int]:
     return hits, total
 
 
+SWIRL = 30.0          # the right-hand rule of the swirl rows (degrees)
+
+
+def _swirl_rows(ctx: Context, n: int, worst_pairs: dict) -> list:
+    """The same swap with the right-hand rule (robots.swirl): the per-run collision frequencies, goals, deadlocks."""
+    from ..sim.stats import clopper_pearson
+
+    runs = ctx.runs({8: 40, 16: 20, 32: 10}[n], {8: 4, 16: 2, 32: 1}[n])
+    doc = _fleet_runs(ctx, n, runs, swirl=SWIRL).document
+    worst = max(doc["collisions"], key=lambda c: c["collision_rate"])
+    worst_pairs[f"swirl = {SWIRL:g} deg"].append((worst["collision_rate"], worst["collision_rate_ci95"]))
+    busiest = max((r for r in doc["constraints"] if r["kind"] == "coupling"), key=lambda r: r["violation_rate"])
+    hit = round(doc["runs_with_any_collision"]["rate"] * runs)
+    kw = dict(method="dpsmpc-tracking", robots=n, p=0.1, swirl=SWIRL)
+    times = list(doc.get("time_to_goal_s", {}).values())
+    slowest = None if not times or any(t is None for t in times) else max(times)
+    return [row("largest per-pair collision frequency", worst["collision_rate"], None, ci=worst["collision_rate_ci95"],
+                runs=runs, **kw),
+            row("largest per-pair collision rate per step (over all runs and steps)", busiest["violation_rate"], None,
+                ci=busiest["violation_ci95"], **kw),
+            row("runs with any collision", hit / runs, None, ci=clopper_pearson(hit, runs), runs=runs, **kw),
+            row("runs in which every robot reaches its goal", doc["all_goals_reached"], None, **kw),
+            row("runs with a deadlock", doc["deadlocks"]["runs_with_deadlock"], None, **kw),
+            row("fallback steps (shifted plan)", doc["fallback_steps"], None, **kw),
+            row("time until every robot is at its goal (slowest run)", slowest, None, unit="s", **kw)]
+
+
 def exp_fleets(ctx: Context) -> dict:
     from ..sim.stats import clopper_pearson
 
-    rows, sizes, net_ms = [], [], []
+    rows, sizes, net_ms, worst_pairs = [], [], [], {"thesis aim": [], f"swirl = {SWIRL:g} deg": []}
     for n, full, quick in ((8, 20, 4), (16, 10, 2), (32, 5, 1)):
         runs = ctx.runs(full, quick)
         run = _fleet_runs(ctx, n, runs, keep=runs)
         doc = run.document
         worst = max(doc["collisions"], key=lambda c: c["collision_rate"])
+        worst_pairs["thesis aim"].append((worst["collision_rate"], worst["collision_rate_ci95"]))
         rows.append(row("largest per-pair collision frequency", worst["collision_rate"], None, method="dpsmpc-tracking",
                         ci=worst["collision_rate_ci95"], robots=n, p=0.1, runs=run.result.runs))
         pair_rows = [r for r in doc["constraints"] if r["kind"] == "coupling"]
@@ -229,6 +257,7 @@ def exp_fleets(ctx: Context) -> dict:
                         robots=n))
         sizes.append(n)
         net_ms.append(st)
+        rows += _swirl_rows(ctx, n, worst_pairs)
     losses = (0.0, 0.05, 0.2)
     rates, cis = [], []
     for q in losses:
@@ -244,7 +273,7 @@ def exp_fleets(ctx: Context) -> dict:
     rows.append(row("runs with any collision", plain.document["runs_with_any_collision"]["rate"], None,
                     method="dpsmpc-tracking", ci=plain.document["runs_with_any_collision"]["ci95"], robots=8,
                     message_loss=0.2, stale_share=0.5))
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4))
     axes[0].loglog(sizes, net_ms, "o-")
     axes[0].set_xlabel("robots")
     axes[0].set_ylabel("network step, median (ms)")
@@ -255,6 +284,17 @@ def exp_fleets(ctx: Context) -> dict:
     axes[1].set_xlabel("probability q that a message is lost")
     axes[1].set_ylabel("runs with any collision (8-robot swap)")
     axes[1].grid(alpha=0.3)
+    for k, (label, pts) in enumerate(worst_pairs.items()):
+        r_ = np.array([q for q, _ in pts])
+        ci = np.array([c for _, c in pts])
+        axes[2].errorbar(np.array(sizes) * (1 + 0.03 * k), r_, yerr=[r_ - ci[:, 0], ci[:, 1] - r_], fmt="o-",
+                         capsize=4, label=label)
+    axes[2].axhline(0.1, color="k", ls=":", lw=1, label="p_ij = 0.1")
+    axes[2].set_xticks(sizes)
+    axes[2].set_xlabel("robots")
+    axes[2].set_ylabel("largest per-pair collision frequency (runs)")
+    axes[2].legend(fontsize=8)
+    axes[2].grid(alpha=0.3)
     save_figure(fig, ctx.out / "fleets.png")
     return experiment("fleets", "Circle swaps of 8, 16 and 32 robots, and lost messages (beyond the thesis)", rows,
                       ["fleets.png"],
@@ -273,7 +313,14 @@ def exp_fleets(ctx: Context) -> dict:
                       "the two halves of (8.38) no longer add up. So a robot takes none of a pair's slack while it "
                       "holds only an older plan of the other (it may not approach it), and the other's half keeps the "
                       "pair apart. Collisions still rise with q, and the shifted plan is needed more often. The rows "
-                      "with stale_share = 0.5 show the same swap when the older plan is taken as new. " + NOTES)
+                      "with stale_share = 0.5 show the same swap when the older plan is taken as new; (5) the jam is a "
+                      "matter of aim, not of the rows: with the right-hand rule (robots.swirl = 30, beyond the "
+                      "thesis: farther than swirl_radius = 10 from its goal a robot aims at the goal turned 30 "
+                      "degrees clockwise about itself) the crowd turns about the centre instead of stopping in it. "
+                      "The rows, the chance constraints and the recursive feasibility are those of (8.48); only the "
+                      "cost's target moves. The rows marked swirl show every robot reaching its goal, no deadlock, "
+                      "and per-pair collision frequencies per run at or below p_ij, because no pair sits on its "
+                      "boundary for long. " + NOTES)
 
 
 def exp_platoon(ctx: Context) -> dict:
