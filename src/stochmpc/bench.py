@@ -400,6 +400,10 @@ def run_bench(json_path=None, quick: bool = False,
 
         fleets = fleet_bench(quick=quick)
         for r in fleets:
+            if "case" in r:
+                print(f"dpsmpc-tracking {r['case']:15s}: agent step {1e3 * r['agent_step_ms_median']:6.1f} us (p95 "
+                      f"{1e3 * r['agent_step_ms_p95']:6.1f})")
+                continue
             o = r["orca"]
             print(f"dpsmpc-tracking {r['robots']:3d}-robot swap: agent step {1e3 * r['agent_step_ms_median']:6.1f} us, "
                   f"network step {r['network_step_ms_median']:6.2f} ms ({r['real_time_factor']:.0f}x real time), "

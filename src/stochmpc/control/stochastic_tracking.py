@@ -232,6 +232,7 @@ class SDPCAgent(RemoteStep):
         H = d.faces
         self._face_q = np.vstack([H[:, 0] ** 2, 2 * H[:, 0] * H[:, 1], H[:, 1] ** 2])        # (3, r)
         self._HT = np.ascontiguousarray(H.T)
+        self._faces_signed = np.concatenate([H, -H])              # row face + r: the face with the sign -1
         self._zbar_pair = np.sqrt(np.maximum(2 * self._Zbar_packed @ self._face_q, 0))      # identical robots
         iu = _tri_index(n)
         E = np.zeros((len(iu[0]), len(iu[0])))
@@ -501,7 +502,7 @@ class SDPCAgent(RemoteStep):
         np.sqrt(spread, out=spread)
         spread *= f[:, None, None]
         delta -= spread
-        best = np.argmax(delta, axis=2)                                                      # (8.31), (8.37)
+        best = delta.argmax(axis=2)                                                          # (8.31), (8.37)
         # every gather below is one flat take: (other, k, face) -> index, the orientation's sign folded into
         # the signed face tables built once
         dbest = delta.ravel().take(best.ravel() + self._cell[:o * N]).reshape(o, N)
@@ -516,10 +517,13 @@ class SDPCAgent(RemoteStep):
         first_a = self._face_G0_neg.take(tab[:, 0], axis=0)                                  # k = 0: on x_bar_t
         first_b = bvals[:, 0] - ROW_MARGIN            # x_bar_t is not a decision: no margin to ask of it
         # the rows on z~ with the steady-state variance (8.42)-(8.47)
-        dt = sign[:, None] * ((zt - tilde) @ H.T) - dist[:, None] - zbar_f
-        lt = np.argmax(dt, axis=1)
-        az = sign[:, None] * H[lt]
-        bz = az @ zt - share * dt.max(axis=1) + ROW_MARGIN
+        dt = (zt - tilde) @ self._HT
+        dt *= sign[:, None]
+        dt -= dist[:, None]
+        dt -= zbar_f
+        lt = dt.argmax(axis=1)
+        az = self._faces_signed.take(lt + self._o_flip[:o], axis=0)                          # sign h of the best face
+        bz = az @ zt - share * dt.ravel().take(lt + self._cell[:o]) + ROW_MARGIN
         # the same rows in position space, a' z_bar_k >= b (k = 1..N-1) and a' z~ >= b, for the optimised variant
         if self.KEEPS_AVOIDANCE_ROWS:
             self._avoid = (s3 * H[best], bvals, az, bz)

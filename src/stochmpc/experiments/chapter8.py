@@ -459,6 +459,11 @@ def fleet_bench(quick: bool = False) -> list[dict]:
     """``stochmpc bench`` part 'fleets': dpsmpc-tracking on the circle swaps (agent step, network step, real-time
     factor, collisions) beside ORCA on the same swaps and noise draws (when pyrvo is installed)."""
     out = []
+    for name in ("robot-obstacle", "robots-swap"):           # the thesis' own cases: one and two robots
+        doc = run_case(builtin_case(name), "dpsmpc-tracking", runs=2 if quick else 10, workers=1).document
+        out.append({"case": name, "agent_step_ms_median": doc["agent_step_time_ms"]["median"],
+                    "agent_step_ms_p95": doc["agent_step_time_ms"]["p95"],
+                    "network_step_ms_median": doc["network_step_time_ms"]["median"]})
     for n in (8, 16, 32):
         runs = 1 if quick else 3
         doc = run_case(builtin_case(f"fleet-swap-{n}"), "dpsmpc-tracking", runs=runs).document
