@@ -128,6 +128,15 @@ def exp_fig_8_3(ctx: Context) -> dict:
     cu = u.document["collisions"][0]
     rows.append(row("collision frequency on the unicycle (7.49)", cu["collision_rate"], 0.29, method="dpsmpc-tracking",
                     ci=cu["collision_rate_ci95"], plant="unicycle"))
+    # between samples a double integrator leaves the chord of its sampled positions by at most a tau^2 / 8: the
+    # design's discs widened by that much per robot cover the inter-sample approach the sampled rows cannot see
+    spec = builtin_table("robots-swap")["robots"]
+    margin = spec["u_max"] * spec["tau"] ** 2 / 8
+    um = _run(ctx, "robots-swap", ctx.runs(250, 40), plant="unicycle", margin=margin)
+    cm = um.document["collisions"][0]
+    rows.append(row("collision frequency on the unicycle (7.49), discs widened by u_max tau^2 / 8 per robot",
+                    cm["collision_rate"], 0.29, method="dpsmpc-tracking", ci=cm["collision_rate_ci95"],
+                    plant="unicycle", margin=margin))
     # optimised gains (8.22) beside fixed (8.48) on the same draws (the first runs of the same seed)
     k = ctx.runs(20, 2)
     opt = _run(ctx, "robots-swap", k, gains="optimised")
@@ -147,7 +156,16 @@ def exp_fig_8_3(ctx: Context) -> dict:
                       "on with y differing by 1; the tightened rows (8.38) already separate their plans by the "
                       "f(0.3) sqrt(h' (Z_1 + Z_2) h) margin several steps ahead, and the fixed LQ gain keeps the "
                       "realised distance close to the planned one, so few steps sit on the boundary. The thesis' "
-                      "higher frequency points to a shorter tau or a smaller margin (neither is printed). " + NOTES)
+                      "higher frequency points to a shorter tau or a smaller margin (neither is printed). On the unicycle "
+                      "the rows hold at the samples only, while collisions are checked at every integration step: "
+                      "robots closing head on at several m/s meet between samples, and the linearising loop does "
+                      "not follow the double integrator exactly, so the frequency rises above p_12. Widening each "
+                      "disc by u_max tau^2 / 8 (robots.margin; the largest distance by which a double integrator "
+                      "with |u| <= u_max leaves the chord of its sampled positions; the chance rows allow |u| > "
+                      "u_max with probability p^u, so the margin is not a bound) lowers it to about p_12. The "
+                      "case's goal tolerance is 2 m: the stationary position spread under W = 0.1 I_4 has a "
+                      "standard deviation of 0.47 m per axis, so at 1 m one robot in ten would end 'off its goal' "
+                      "by noise alone. " + NOTES)
 
 
 def exp_fig_8_7(ctx: Context) -> dict:
