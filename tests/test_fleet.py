@@ -362,3 +362,24 @@ def test_swirl_resolves_the_16_robot_jam_that_deadlocks_the_thesis_aim():
     assert straight["deadlocks"]["runs_with_deadlock"] == 2 and straight["all_goals_reached"] == 0.0
     assert turned["deadlocks"]["runs_with_deadlock"] == 0 and turned["all_goals_reached"] == 1.0
     assert turned["fallback_steps"] == 0
+
+
+def test_rows_do_not_depend_on_what_the_row_buffers_held_before():
+    """When fewer others are heard (out of range, plan expired), the rows on z~ move into buffer rows that held
+    horizon rows: they must be rebuilt whole."""
+    import copy
+
+    _, sc = scenario_for(builtin_case("fleet-swap-8"), "dpsmpc-tracking", steps=5)
+    agents = [f() for f in sc.agent_factories]
+    x = sc.x0.reshape(len(agents), -1)
+    first = [a.initial_outbox()[0] for a in agents]
+    me = agents[0]
+    me.memory = 0                                   # a robot not heard this step is forgotten at once
+    me.step(x[0], [m._replace(receiver=0) for m in first[1:]])                       # t = 0: seven others
+    msg = agents[1].step(x[1], [m._replace(receiver=1) for j, m in enumerate(first) if j != 1])[1][0]
+    me._read([msg._replace(receiver=0)])                                              # t = 1: one other
+    G, b, G0 = me._rows()[:3]
+    fresh = copy.deepcopy(me)
+    fresh._allocate(fresh._cap)                     # zeroed buffers
+    G_, b_, G0_ = fresh._rows()[:3]
+    assert G.shape == G_.shape and np.array_equal(G, G_) and np.array_equal(b, b_) and np.array_equal(G0, G0_)

@@ -536,7 +536,11 @@ class SDPCAgent(RemoteStep):
         self._face_G_signed.take(rows_k, axis=0, out=self._Gb[r0:r1], mode="clip")          # (o (N - 1), nth)
         self._face_G0_signed.take(rows_k, axis=0, out=self._G0b[r0:r1], mode="clip")
         self._bb[r0:r1] = -bvals[:, 1:].ravel()
+        # rows r1.. held other rows when there were more others (a robot left radio range, a plan expired): clear
+        # what a row on z~ does not use
+        self._Gb[r1:r2, :self._nv] = 0.0
         self._Gb[r1:r2, self._nv:] = -az
+        self._G0b[r1:r2] = 0.0
         self._bb[r1:r2] = -bz
         return (self._Gb[:r2], self._bb[:r2], self._G0b[:r2], self._tight_q, self._tight_s, self._tight_f,
                 first_a, first_b)
