@@ -276,6 +276,9 @@ def exp_fleets(ctx: Context) -> dict:
         sizes.append(n)
         net_ms.append(st)
         rows += _swirl_rows(ctx, n, worst_pairs)
+        if n == 8:
+            span = max(float(np.linalg.norm(rec.extras["plans"][:, :, -1] - rec.extras["plans"][:, :, 0], axis=-1).max())
+                       for rec in run.result.records)
     losses = (0.0, 0.05, 0.2)
     rates, cis = [], []
     for q in losses:
@@ -287,6 +290,16 @@ def exp_fleets(ctx: Context) -> dict:
                         robots=8, message_loss=q, stale_share=0.0))
         rows.append(row("fallback steps (shifted plan)", r.document["fallback_steps"], None, method="dpsmpc-tracking",
                         robots=8, message_loss=q, stale_share=0.0))
+    # a finite radio range: robots first hear each other with plans made without each other
+    rows.append(row("longest plan (distance from its first to its last mean position)", span, None,
+                    method="dpsmpc-tracking", robots=8))
+    for reach in (30.0, 60.0):
+        r = _fleet_runs(ctx, 8, ctx.runs(40, 4), comm_range=reach)
+        any_c = r.document["runs_with_any_collision"]
+        rows.append(row("runs with any collision", any_c["rate"], None, method="dpsmpc-tracking", ci=any_c["ci95"],
+                        robots=8, comm_range=reach))
+        rows.append(row("fallback steps (shifted plan)", r.document["fallback_steps"], None, method="dpsmpc-tracking",
+                        robots=8, comm_range=reach))
     plain = _fleet_runs(ctx, 8, ctx.runs(120, 4), message_loss=0.2, stale_share=0.5)   # an older plan taken as new
     rows.append(row("runs with any collision", plain.document["runs_with_any_collision"]["rate"], None,
                     method="dpsmpc-tracking", ci=plain.document["runs_with_any_collision"]["ci95"], robots=8,
@@ -326,7 +339,12 @@ def exp_fleets(ctx: Context) -> dict:
                       "robots block each other in the middle) that the result documents list; (3) with a finite "
                       "radio range (robots.comm_range) two robots can first hear each other when their plans, made "
                       "without each other, already conflict: (8.38) then has no candidate and the shifted plan is "
-                      "applied, so all-to-all messages are used here; (4) a lost message leaves the receiver with "
+                      "applied. The rows with comm_range show it: a range shorter than a plan is long (30 m against "
+                      "plans of about 40 m) makes first contacts conflict, falls back and collides; a range of 1.5 "
+                      "plans (60 m) gives the all-to-all result, because two plans that start 60 m apart cannot "
+                      "meet before the next messages. So choose comm_range above the distance two plans can close, "
+                      "at most twice a plan's length; the swaps use all-to-all messages; (4) a lost message leaves the "
+                      "receiver with "
                       "the sender's plan of an earlier step, shifted, while the sender used the receiver's newest: "
                       "the two halves of (8.38) no longer add up. So a robot takes none of a pair's slack while it "
                       "holds only an older plan of the other (it may not approach it), and the other's half keeps the "
