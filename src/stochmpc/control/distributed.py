@@ -49,6 +49,14 @@ class Numbers(tuple):
         obj.array = arr
         return obj
 
+    @classmethod
+    def adopt(cls, arr: np.ndarray) -> Numbers:
+        """The numbers of ``arr`` without a copy: ``arr`` becomes read-only (its owner hands it over)."""
+        arr.flags.writeable = False
+        obj = super().__new__(cls, arr.tolist())
+        obj.array = arr
+        return obj
+
     def __reduce__(self):
         return (Numbers, (tuple(self),))
 

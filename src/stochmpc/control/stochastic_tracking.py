@@ -326,7 +326,8 @@ class SDPCAgent(RemoteStep):
         cached = self._own_msg
         vec = cached[1] if cached is not None and cached[0] is p else np.concatenate(
             [p.z_tilde, p.positions.ravel(), p.variances.ravel(), [p.radius]])
-        return [Message(self.index, BROADCAST, step, step, Numbers(vec))]
+        return [Message(self.index, BROADCAST, step, step, Numbers(vec) if cached is None or cached[0] is not p
+                        else Numbers.adopt(vec))]
 
     def initial_outbox(self) -> list:
         return self._broadcast(-1)
@@ -463,7 +464,8 @@ class SDPCAgent(RemoteStep):
                                         self._o_zbar_f[:o])
         if nb:
             # every neighbour's plan at once: values (nb, L), windows shifted by each plan's age
-            V = np.array([v for v, _ in self._heard.values()])
+            V = (next(iter(self._heard.values()))[0][None] if nb == 1
+                 else np.array([v for v, _ in self._heard.values()]))
             L2 = 2 + 2 * (N + 1)
             last = self.t - 1
             if self._all_fresh:                                      # all plans from last step: entries 1..N
@@ -589,7 +591,7 @@ class SDPCAgent(RemoteStep):
         tf = self._LF_x @ x0 + at_goal[0]                 # theta and f of the QP in one product each
         theta, f = tf[:self._nth], tf[self._nth:]
         jx = x0 @ (self._Yx @ x0)
-        val = 0.5 * theta @ (self._H @ theta) + f @ theta + jx + at_goal[2]
+        val = 0.5 * (theta @ (self._H @ theta)) + f @ theta + jx + at_goal[2]      # x 0.5 is exact: same bits
         return theta, float(val + self._lam @ Xt + self._c0), f, jx
 
     def _solve(self, G, b, x0, Xt, goal, f=None, constant=None):
