@@ -82,8 +82,9 @@ def _deliver(outboxes, positions, sc: FleetScenario, rng) -> tuple[list, int, in
         receivers = np.flatnonzero(heard[:, j]).tolist()
         for msg in out:
             sender, step, time_, values = msg.sender, msg.step, msg.time, msg.values
-            for i in receivers:
-                inboxes[i].append(type(msg)(sender, i, step, time_, values))
+            kind = type(msg)
+            for i in receivers:     # tuple.__new__ skips the named tuple's Python-level constructor (1000 copies/step)
+                inboxes[i].append(tuple.__new__(kind, (sender, i, step, time_, values)))
             count += len(receivers)
             floats += len(receivers) * len(values)
     return inboxes, count, floats
