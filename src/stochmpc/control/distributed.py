@@ -61,12 +61,6 @@ class Numbers(tuple):
         return (Numbers, (tuple(self),))
 
 
-def numbers_of(values) -> np.ndarray:
-    """The float64 array of a message's values (no copy for :class:`Numbers`)."""
-    arr = getattr(values, "array", None)
-    return arr if arr is not None else np.asarray(values, dtype=float)
-
-
 class Message(NamedTuple):
     """A message: plain numbers, JSON-serialisable with ``_asdict()``.
 

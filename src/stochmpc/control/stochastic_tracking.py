@@ -28,7 +28,7 @@ import numpy as np
 from .._checks import InputError
 from ..design.stochastic_tracking import SDPCAgentDesign
 from .base import InfeasibleStart, RemoteStep, SetpointSchedule, StepInfo, accept_design, adopt_offline
-from .distributed import Message, Numbers, numbers_of
+from .distributed import Message, Numbers
 from .qp import prediction_matrices
 
 BROADCAST = -1        # receiver of a broadcast message: whoever is in range
@@ -335,23 +335,27 @@ class SDPCAgent(RemoteStep):
     def _read(self, inbox) -> None:
         me, last, heard = self.index, self.t - 1, self._heard
         size = 2 + 5 * (self.design.N + 1) + 1
-        for msg in inbox:
-            sender, values = msg.sender, msg.values
-            if msg.receiver != me:
-                raise InputError("inbox", f"robot {self.name!r} got a message addressed to agent {msg.receiver}")
-            if sender == me:
-                raise InputError("inbox", f"robot {self.name!r} got its own message")
-            if msg.step != last:
-                raise InputError("inbox", f"robot {self.name!r} at step {self.t} got a message of step {msg.step}")
-            if len(values) != size:
-                raise InputError("inbox", f"robot {self.name!r} got a plan of {len(values)} numbers")
-            heard[sender] = (numbers_of(values), last)
+        for sender, receiver, step, _, values in inbox:
+            if receiver != me or sender == me or step != last or len(values) != size:
+                self._refuse(sender, receiver, step, values)
+            arr = getattr(values, "array", None)                 # Numbers: the sender's array, no conversion
+            heard[sender] = (arr if arr is not None else np.asarray(values, dtype=float), last)
         # every message carries step t - 1 (checked above): all plans are fresh when every robot heard spoke now
         fresh = len({msg.sender for msg in inbox}) if inbox else 0
         if fresh != len(heard):
             for j in [j for j, (_, sent) in heard.items() if last - sent > self.memory]:
                 del heard[j]
         self._all_fresh = fresh == len(heard)
+
+    def _refuse(self, sender, receiver, step, values) -> None:
+        """The error naming what is wrong with a message (the information pattern, enforced)."""
+        if receiver != self.index:
+            raise InputError("inbox", f"robot {self.name!r} got a message addressed to agent {receiver}")
+        if sender == self.index:
+            raise InputError("inbox", f"robot {self.name!r} got its own message")
+        if step != self.t - 1:
+            raise InputError("inbox", f"robot {self.name!r} at step {self.t} got a message of step {step}")
+        raise InputError("inbox", f"robot {self.name!r} got a plan of {len(values)} numbers")
 
     def _window(self, plan: Plan) -> tuple[np.ndarray, np.ndarray]:
         """A plan's positions and variances for t..t+N-1, shifted by its age (the last entry held)."""
