@@ -351,6 +351,11 @@ def test_swirl_turns_the_aim_clockwise_about_the_robot_and_aims_straight_near_th
     plain = builtin_table("robots-swap")
     _, sc0 = scenario_for(case_from_dict(plain), "dpsmpc-tracking", steps=5)
     assert np.array_equal(sc0.agent_factories[0]().aim(x), [90.0, 50.0])
+    from stochmpc.control.stochastic_tracking import SDPCAgent
+
+    with pytest.raises(InputError) as err:
+        SDPCAgent(agent.design, x, [(0, [90.0, 50.0])], swirl=95.0)
+    assert err.value.where == "swirl"
 
 
 @pytest.mark.slow
