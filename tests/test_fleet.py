@@ -190,7 +190,7 @@ def test_agents_as_dask_actors_give_the_identical_document(name, keys):
     distributed = pytest.importorskip("distributed")
     case = builtin_case(name)
     local = run_case(case, "dpsmpc-tracking", runs=1, steps=30).document
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cl, \
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=":0") as cl, \
             distributed.Client(cl) as client:
         remote = run_case(case, "dpsmpc-tracking", runs=1, steps=30, agents_on_dask=client).document
     for key in keys:

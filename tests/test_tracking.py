@@ -147,7 +147,7 @@ def test_agents_as_dask_actors_give_the_identical_document():
     distributed = pytest.importorskip("distributed")
     case = builtin_case("four-tank-tracking")
     local = run_case(case, "dpc", steps=60).document
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cl, \
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=":0") as cl, \
             distributed.Client(cl) as client:
         remote = run_case(case, "dpc", steps=60, agents_on_dask=client).document
     for key in ("constraints", "goal_reached", "messages_per_step", "setpoints", "cost_mean"):
