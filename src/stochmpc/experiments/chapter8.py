@@ -223,7 +223,7 @@ def _swirl_rows(ctx: Context, n: int, worst_pairs: dict) -> list:
     """The same swap with the right-hand rule (robots.swirl): the per-run collision frequencies, goals, deadlocks."""
     from ..sim.stats import clopper_pearson
 
-    runs = ctx.runs({8: 40, 16: 20, 32: 10}[n], {8: 4, 16: 2, 32: 1}[n])
+    runs = ctx.runs({8: 40, 16: 20, 32: 30}[n], {8: 4, 16: 2, 32: 1}[n])
     doc = _fleet_runs(ctx, n, runs, swirl=SWIRL).document
     worst = max(doc["collisions"], key=lambda c: c["collision_rate"])
     worst_pairs[f"swirl = {SWIRL:g} deg"].append((worst["collision_rate"], worst["collision_rate_ci95"]))
