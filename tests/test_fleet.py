@@ -3,6 +3,8 @@ risk with intervals, recursive feasibility, the information pattern (radio range
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -372,8 +374,6 @@ def test_swirl_resolves_the_16_robot_jam_that_deadlocks_the_thesis_aim():
 def test_rows_do_not_depend_on_what_the_row_buffers_held_before():
     """When fewer others are heard (out of range, plan expired), the rows on z~ move into buffer rows that held
     horizon rows: they must be rebuilt whole."""
-    import copy
-
     _, sc = scenario_for(builtin_case("fleet-swap-8"), "dpsmpc-tracking", steps=5)
     agents = [f() for f in sc.agent_factories]
     x = sc.x0.reshape(len(agents), -1)
@@ -388,3 +388,47 @@ def test_rows_do_not_depend_on_what_the_row_buffers_held_before():
     fresh._allocate(fresh._cap)                     # zeroed buffers
     G_, b_, G0_ = fresh._rows()[:3]
     assert G.shape == G_.shape and np.array_equal(G, G_) and np.array_equal(b, b_) and np.array_equal(G0, G0_)
+
+
+def test_deciding_without_the_rows_of_far_robots_changes_no_decision(monkeypatch):
+    """The shortcut of SDPCAgent._far_from_all must give the very document the full rows give, bit for bit; and its
+    bounds must hold in the worst direction: a plan that moves z_k by the whole bound against a row's face still
+    satisfies that row, at every k, for every far robot, and on z~."""
+    from stochmpc.control.stochastic_tracking import SDPCAgent
+
+    def document(screens):
+        monkeypatch.setattr(SDPCAgent, "SCREENS_FAR_OTHERS", screens)
+        doc = run_case(builtin_case("fleet-swap-8"), "dpsmpc-tracking", runs=2, workers=1).document
+        return {k: v for k, v in doc.items() if "time" not in k}
+
+    assert document(True) == document(False)
+
+    _, sc = scenario_for(builtin_case("fleet-swap-8"), "dpsmpc-tracking", steps=40)
+    agents = [f() for f in sc.agent_factories]
+    for a in agents:
+        a.KEEPS_AVOIDANCE_ROWS = True                # the rows also in position space: a' z_k >= b
+    x = sc.x0.reshape(len(agents), -1).copy()
+    outs = [a.initial_outbox()[0] for a in agents]
+    checked = 0
+    for _ in range(40):
+        new_outs = []
+        for i, a in enumerate(agents):
+            inbox = [m._replace(receiver=i) for j, m in enumerate(outs) if j != i]
+            probe = copy.deepcopy(a)
+            probe._read(inbox)
+            others = probe._others()
+            far = probe._far_from_all(others)
+            if far is not None:
+                own_pos, zt, move2, move_z2 = far
+                probe._rows_from(others)
+                faces, b, az, bz = probe._avoid                      # (o, N, 2), (o, N), (o, 2), (o,)
+                worst = (faces * own_pos[None]).sum(axis=2) - np.sqrt(move2)[None]
+                assert np.all(worst >= b)
+                assert np.all(az @ zt - np.sqrt(move_z2) >= bz)
+                checked += 1
+            u, out = a.step(x[i], inbox)
+            d = a.design
+            x[i] = d.A @ x[i] + d.B @ u
+            new_outs.append(out[0])
+        outs = new_outs
+    assert checked > 100

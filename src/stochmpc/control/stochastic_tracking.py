@@ -36,6 +36,10 @@ ROW_TOL = 1e-6        # DAQP's primal tolerance: a plan may miss a row by this m
 ROW_MARGIN = 2e-6     # coupling rows are asked with this margin, so that the plan they produce, missed by at most
                       # ROW_TOL, still leaves delta >= 0 next step: round-off cannot accumulate into infeasibility
 EQUALITY = 5          # DAQP sense: active and immutable (an equality row)
+FAR_MOVE = 0.5        # an other counts as far when a plan may move this much before any of its rows can bind
+FAR_PAUSE = 5         # steps without that test after it failed (in a crowd it costs and never decides)
+FAR_SLACK = 1e-6      # what the bound keeps back, so that the rows' residuals computed in floating point stay <= 0
+_UNDECIDED = object()  # _best on the fixed rows alone could not decide: build every row
 
 
 class Plan(NamedTuple):
@@ -105,6 +109,7 @@ class SDPCAgent(RemoteStep):
     method = "dpsmpc-tracking"
     measures = "state"
     KEEPS_AVOIDANCE_ROWS = False      # the optimised variant reads them in position space
+    SCREENS_FAR_OTHERS = True         # decide without the rows of others too far to bind (see _far_from_all)
 
     def __init__(self, design: SDPCAgentDesign, start, setpoints, memory: int | None = None,
                  stale_share: float = 0.0, swirl: float = 0.0, swirl_radius: float = 10.0):
@@ -232,6 +237,7 @@ class SDPCAgent(RemoteStep):
         H = d.faces
         self._face_q = np.vstack([H[:, 0] ** 2, 2 * H[:, 0] * H[:, 1], H[:, 1] ** 2])        # (3, r)
         self._HT = np.ascontiguousarray(H.T)
+        self._cos_face = float(np.cos(np.pi / max(H.shape[0], 3)))   # max_h h'd >= |d| cos(pi / r), unit normals
         self._faces_signed = np.concatenate([H, -H])              # row face + r: the face with the sign -1
         self._zbar_pair = np.sqrt(np.maximum(2 * self._Zbar_packed @ self._face_q, 0))      # identical robots
         iu = _tri_index(n)
@@ -301,6 +307,7 @@ class SDPCAgent(RemoteStep):
         self._heard = {}
         self._sign_for = None
         self._own_msg = None          # (the plan, its broadcast vector) once a step has planned
+        self._near_until = 0          # the first step at which _far_from_all is tried again
         self._cap = -1
         self._allocate(len(d.obstacle_radii) + 1)
         self.counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0}
@@ -374,36 +381,24 @@ class SDPCAgent(RemoteStep):
         if x.shape != (d.n,):
             raise InputError("x", f"robot {self.name!r} measures {d.n} states, got shape {x.shape}")
         self._read(inbox)
-        G, b0, G0, tight_q, tight_s, tight_f, first_a, first_b = self._rows()
         goal = self.aim(x)
-        best = None
         info = StepInfo()
         candidates = [("reset", x, self._zero_tri)]
         if self._plan is not None:
             theta, xb, Xp = self._plan
             candidates.append(("predict", self._pred.Ox[1] @ xb + self._pred.Gx[1] @ theta[:self._nv],
                                self._next_packed(Xp)))
-        threshold = first_b - (ROW_TOL + 1e-9 * float(abs(first_b).max())) if first_b.size else None
         at_goal = self._goal_terms(goal)          # the goal's share of theta*, f and the cost: once per step
-        for name, x0, Xt in candidates:
-            # the k = 0 coupling rows hold x_bar_t alone: conditions on the initialisation, not QP rows
-            if threshold is not None and (first_a @ x0 < threshold).any():
-                continue
-            free, bound, f, jx = self._equality_optimum(x0, Xt, at_goal)
-            if best is not None and bound >= best[1]:
-                continue                       # not even its relaxation beats the candidate already found
-            b = b0 - G0 @ x0
-            nt = tight_q.shape[0]
-            ne = d.n                                  # rows 0..n-1: the terminal equality
-            if nt:
-                b[ne:ne + nt] -= (self._tight_s1 if Xt is self._zero_tri and tight_s is self._tight_s
-                                  else np.sqrt(np.maximum(tight_q @ Xt + tight_s, 0.0)) * tight_f)
-            if (G[ne:] @ free - b[ne:]).max() <= 0:
-                sol = (free, bound)            # the relaxation's optimum is admissible: it is the optimum
-            else:
-                sol = self._solve(G, b, x0, Xt, goal, f, jx + at_goal[2])
-            if sol is not None and (best is None or sol[1] < best[1]):
-                best = (name, sol[1], sol[0], x0, Xt)
+        others = self._others() if self.SCREENS_FAR_OTHERS else None
+        best = _UNDECIDED
+        if others is not None and self.t >= self._near_until:
+            far = self._far_from_all(others)
+            if far is not None:                    # decided on the fixed rows alone, or undecided
+                best = self._best(self._fixed_rows(), candidates, goal, at_goal, far)
+            if best is _UNDECIDED:                 # among others: the full rows for the next few steps too
+                self._near_until = self.t + FAR_PAUSE
+        if best is _UNDECIDED:
+            best = self._best(self._rows() if others is None else self._rows_from(others), candidates, goal, at_goal)
         if best is None:
             if self._plan is None:
                 raise InfeasibleStart(f"robot {self.name!r}: (8.48) has no solution at the initial state")
@@ -427,6 +422,71 @@ class SDPCAgent(RemoteStep):
         self.t += 1
         return d.K @ x + theta[:d.m], out                                    # (8.49): u_bar + K (x - x_bar)
 
+    def _best(self, rows, candidates, goal, at_goal, far=None):
+        """The cheapest admissible initialisation of (8.48) on ``rows``: (name, cost, theta, x_bar_t, X_t) or None.
+
+        With ``far`` (see :meth:`_far_from_all`) ``rows`` are the fixed rows alone; a candidate is then decided only
+        when its equality-constrained optimum satisfies them and stays within every other's bound, and
+        ``_UNDECIDED`` is returned as soon as one is not (the caller then builds every row): the decision is
+        the one the full rows give.
+        """
+        d = self.design
+        G, b0, G0, tight_q, tight_s, tight_f, first_a, first_b = rows
+        best = None
+        threshold = first_b - (ROW_TOL + 1e-9 * float(abs(first_b).max())) if first_b.size else None
+        for name, x0, Xt in candidates:
+            # the k = 0 coupling rows hold x_bar_t alone: conditions on the initialisation, not QP rows
+            if threshold is not None and (first_a @ x0 < threshold).any():
+                continue
+            free, bound, f, jx = self._equality_optimum(x0, Xt, at_goal)
+            if best is not None and bound >= best[1]:
+                continue                       # not even its relaxation beats the candidate already found
+            b = b0 - G0 @ x0
+            nt = tight_q.shape[0]
+            ne = d.n                                  # rows 0..n-1: the terminal equality
+            if nt:
+                b[ne:ne + nt] -= (self._tight_s1 if Xt is self._zero_tri and tight_s is self._tight_s
+                                  else np.sqrt(np.maximum(tight_q @ Xt + tight_s, 0.0)) * tight_f)
+            if (G[ne:] @ free - b[ne:]).max() <= 0 and (far is None or self._within(far, free, x0)):
+                sol = (free, bound)            # the relaxation's optimum is admissible: it is the optimum
+            elif far is not None:
+                return _UNDECIDED
+            else:
+                sol = self._solve(G, b, x0, Xt, goal, f, jx + at_goal[2])
+            if sol is not None and (best is None or sol[1] < best[1]):
+                best = (name, sol[1], sol[0], x0, Xt)
+        return best
+
+    def _far_from_all(self, others):
+        """Bounds within which a plan satisfies every other's rows, or None when some other is near.
+
+        For unit normals h of the r-gon, max_h h'd >= |d| cos(pi / r) and h' Z h <= tr Z, so
+        |z_k|t-1 - c_k| cos(pi / r) - (r_i + r_j) - f sqrt(tr(Z_i + Z_j)) bounds (8.30)/(8.36)'s delta at k from
+        below. A plan whose z_k moves less than share * bound - ROW_MARGIN from z_k|t-1 satisfies that other's
+        row (8.32)/(8.38) at k (and its k = 0 condition), since |h'(z_k - z_k|t-1)| <= |z_k - z_k|t-1|; the same
+        bound on |z~ - z~_t-1| covers its rows (8.44)/(8.47) on z~.
+        """
+        own_pos, own_var, zt, o, centres, var_o, tilde, sign, dist, f, share, zbar_f = others
+        gap = own_pos[None] - centres                                                        # (o, N, 2)
+        var = own_var[None] + var_o
+        reach = np.sqrt((gap * gap).sum(axis=2)) * self._cos_face - dist[:, None] \
+            - f[:, None] * np.sqrt(np.maximum(var[:, :, 0] + var[:, :, 2], 0.0))
+        move = (share[:, None] * reach).min(axis=0) - ROW_MARGIN - FAR_SLACK                   # (N,)
+        dz = zt - tilde
+        move_z = float((share * (np.sqrt((dz * dz).sum(axis=1)) * self._cos_face - dist - zbar_f.max(axis=1))).min()) \
+            - ROW_MARGIN - FAR_SLACK
+        if move.min() < FAR_MOVE or move_z < FAR_MOVE:
+            return None
+        return own_pos, zt, move * move, move_z * move_z
+
+    def _within(self, far, theta, x0) -> bool:
+        """True when the plan (theta, x_bar_t) moves less than the bounds of :meth:`_far_from_all`."""
+        own_pos, zt, move2, move_z2 = far
+        N = self.design.N
+        step = (self._pos_G_flat[:2 * N] @ theta + self._pos_G0_flat[:2 * N] @ x0).reshape(N, 2) - own_pos
+        dz = theta[self._nv:] - zt
+        return bool(((step * step).sum(axis=1) <= move2).all() and dz @ dz <= move_z2)
+
     def _record(self, theta, x0, Xt) -> None:
         """The plan this step broadcasts: z~, the mean positions and the output variances over t..t+N."""
         d = self.design
@@ -447,18 +507,27 @@ class SDPCAgent(RemoteStep):
         'others': a centre trajectory, a variance, a radius sum, f(p), a share (1 for an obstacle, 1/2 for a pair)
         and an orientation (the lower index's y_i - y_j orients a pair's faces).
         """
+        others = self._others()
+        return self._fixed_rows() if others is None else self._rows_from(others)
+
+    def _fixed_rows(self):
+        """The rows no other robot or obstacle enters (and no k = 0 conditions)."""
+        self._avoid = None
+        r = self._r_fixed
+        return (self._Gb[:r], self._bb[:r], self._G0b[:r], self._tight_q, self._tight_s, self._tight_f,
+                np.zeros((0, self.design.n)), np.zeros(0))
+
+    def _others(self):
+        """The others' arrays for this step (None without any): own window, z~, and per other its centres,
+        variances, z~, orientation, radius sum, f(p), share of the slack and steady-state spread."""
         d = self.design
         N = d.N
-        H = d.faces
         own_pos, own_var = self._window(self._own)
         zt = self._own.z_tilde
         no = len(d.obstacle_radii)
         nb = len(self._heard)
         if no + nb == 0:
-            self._avoid = None
-            r = self._r_fixed
-            return (self._Gb[:r], self._bb[:r], self._G0b[:r], self._tight_q, self._tight_s, self._tight_f,
-                    np.zeros((0, d.n)), np.zeros(0))
+            return None
         o = no + nb
         if o > self._cap:
             self._allocate(o)
@@ -494,6 +563,14 @@ class SDPCAgent(RemoteStep):
             sign[no:] = self._sign_cache
             self._o_flip[no:o] = self._flip_cache
             dist[no:] = d.radius + V[:, -1]
+        return own_pos, own_var, zt, o, centres, var_o, tilde, sign, dist, f, share, zbar_f
+
+    def _rows_from(self, others):
+        """:meth:`_rows` from the others' arrays of :meth:`_others`."""
+        d = self.design
+        N = d.N
+        H = d.faces
+        own_pos, own_var, zt, o, centres, var_o, tilde, sign, dist, f, share, zbar_f = others
         s3 = sign[:, None, None]
         r = H.shape[0]
         proj = own_pos @ self._HT                                                            # (N, r)
@@ -872,6 +949,8 @@ class SDPCCouplingAgent(SDPCAgent):
     * d_{l,i}' x~ of the sender's z~.
     That is 2 N + 4 numbers per row.
     """
+
+    SCREENS_FAR_OTHERS = False        # its coupling rows come from its own _rows
 
     def _build_offline(self) -> None:
         super()._build_offline()
