@@ -333,8 +333,7 @@ class SDPCAgent(RemoteStep):
         cached = self._own_msg
         vec = cached[1] if cached is not None and cached[0] is p else np.concatenate(
             [p.z_tilde, p.positions.ravel(), p.variances.ravel(), [p.radius]])
-        return [Message(self.index, BROADCAST, step, step, Numbers(vec) if cached is None or cached[0] is not p
-                        else Numbers.adopt(vec))]
+        return [Message(self.index, BROADCAST, step, step, Numbers.adopt(vec))]     # vec is this plan's own
 
     def initial_outbox(self) -> list:
         return self._broadcast(-1)
