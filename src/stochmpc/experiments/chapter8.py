@@ -306,6 +306,8 @@ def exp_fleets(ctx: Context) -> dict:
                     message_loss=0.2, stale_share=0.5))
     fig, axes = plt.subplots(1, 3, figsize=(16, 4))
     axes[0].loglog(sizes, net_ms, "o-")
+    axes[0].set_xticks(sizes, [str(n) for n in sizes])
+    axes[0].xaxis.set_minor_locator(plt.NullLocator())
     axes[0].set_xlabel("robots")
     axes[0].set_ylabel("network step, median (ms)")
     axes[0].grid(alpha=0.3, which="both")
