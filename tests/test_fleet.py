@@ -391,7 +391,7 @@ def test_rows_do_not_depend_on_what_the_row_buffers_held_before():
 
 
 def test_deciding_without_the_rows_of_far_robots_changes_no_decision(monkeypatch):
-    """The shortcut of SDPCAgent._far_from_all must give the very document the full rows give, bit for bit; and its
+    """The shortcut of SDPCAgent._far_bounds must give the very document the full rows give, bit for bit; and its
     bounds must hold in the worst direction: a plan that moves z_k by the whole bound against a row's face still
     satisfies that row, at every k, for every far robot, and on z~."""
     from stochmpc.control.stochastic_tracking import SDPCAgent
@@ -417,7 +417,7 @@ def test_deciding_without_the_rows_of_far_robots_changes_no_decision(monkeypatch
             probe = copy.deepcopy(a)
             probe._read(inbox)
             others = probe._others()
-            far = probe._far_from_all(others)
+            far = probe._far_bounds()
             if far is not None:
                 own_pos, zt, move2, move_z2 = far
                 probe._rows_from(others)

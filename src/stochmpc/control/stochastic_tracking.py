@@ -109,7 +109,7 @@ class SDPCAgent(RemoteStep):
     method = "dpsmpc-tracking"
     measures = "state"
     KEEPS_AVOIDANCE_ROWS = False      # the optimised variant reads them in position space
-    SCREENS_FAR_OTHERS = True         # decide without the rows of others too far to bind (see _far_from_all)
+    SCREENS_FAR_OTHERS = True         # decide without the rows of others too far to bind (see _far_bounds)
 
     def __init__(self, design: SDPCAgentDesign, start, setpoints, memory: int | None = None,
                  stale_share: float = 0.0, swirl: float = 0.0, swirl_radius: float = 10.0):
@@ -240,6 +240,9 @@ class SDPCAgent(RemoteStep):
         self._cos_face = float(np.cos(np.pi / max(H.shape[0], 3)))   # max_h h'd >= |d| cos(pi / r), unit normals
         self._faces_signed = np.concatenate([H, -H])              # row face + r: the face with the sign -1
         self._zbar_pair = np.sqrt(np.maximum(2 * self._Zbar_packed @ self._face_q, 0))      # identical robots
+        # the largest steady-state spread over the faces, times f (the z~ rows' term in _far_bounds)
+        self._zbar_max_pair = float((self._zbar_pair * d.f_pair).max()) if self._zbar_pair.size else 0.0
+        self._zbar_max_obstacle = float((self._zbar_faces * d.f_obstacle).max()) if self._zbar_faces.size else 0.0
         iu = _tri_index(n)
         E = np.zeros((len(iu[0]), len(iu[0])))
         for c, (a_, b_) in enumerate(zip(*iu)):
@@ -307,7 +310,7 @@ class SDPCAgent(RemoteStep):
         self._heard = {}
         self._sign_for = None
         self._own_msg = None          # (the plan, its broadcast vector) once a step has planned
-        self._near_until = 0          # the first step at which _far_from_all is tried again
+        self._near_until = 0          # the first step at which _far_bounds is tried again
         self._cap = -1
         self._allocate(len(d.obstacle_radii) + 1)
         self.counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0}
@@ -388,16 +391,15 @@ class SDPCAgent(RemoteStep):
             candidates.append(("predict", self._pred.Ox[1] @ xb + self._pred.Gx[1] @ theta[:self._nv],
                                self._next_packed(Xp)))
         at_goal = self._goal_terms(goal)          # the goal's share of theta*, f and the cost: once per step
-        others = self._others() if self.SCREENS_FAR_OTHERS else None
         best = _UNDECIDED
-        if others is not None and self.t >= self._near_until:
-            far = self._far_from_all(others)
+        if self.SCREENS_FAR_OTHERS and self.t >= self._near_until and (self._heard or self._o_count):
+            far = self._far_bounds()
             if far is not None:                    # decided on the fixed rows alone, or undecided
                 best = self._best(self._fixed_rows(), candidates, goal, at_goal, far)
             if best is _UNDECIDED:                 # among others: the full rows for the next few steps too
                 self._near_until = self.t + FAR_PAUSE
         if best is _UNDECIDED:
-            best = self._best(self._rows() if others is None else self._rows_from(others), candidates, goal, at_goal)
+            best = self._best(self._rows(), candidates, goal, at_goal)
         if best is None:
             if self._plan is None:
                 raise InfeasibleStart(f"robot {self.name!r}: (8.48) has no solution at the initial state")
@@ -424,7 +426,7 @@ class SDPCAgent(RemoteStep):
     def _best(self, rows, candidates, goal, at_goal, far=None):
         """The cheapest admissible initialisation of (8.48) on ``rows``: (name, cost, theta, x_bar_t, X_t) or None.
 
-        With ``far`` (see :meth:`_far_from_all`) ``rows`` are the fixed rows alone; a candidate is then decided only
+        With ``far`` (see :meth:`_far_bounds`) ``rows`` are the fixed rows alone; a candidate is then decided only
         when its equality-constrained optimum satisfies them and stays within every other's bound, and
         ``_UNDECIDED`` is returned as soon as one is not (the caller then builds every row): the decision is
         the one the full rows give.
@@ -456,30 +458,56 @@ class SDPCAgent(RemoteStep):
                 best = (name, sol[1], sol[0], x0, Xt)
         return best
 
-    def _far_from_all(self, others):
-        """Bounds within which a plan satisfies every other's rows, or None when some other is near.
+    def _far_bounds(self):
+        """Bounds within which a plan satisfies every other's rows, or None when some other is near (or a plan
+        heard is older than the last step).
 
         For unit normals h of the r-gon, max_h h'd >= |d| cos(pi / r) and h' Z h <= tr Z, so
         |z_k|t-1 - c_k| cos(pi / r) - (r_i + r_j) - f sqrt(tr(Z_i + Z_j)) bounds (8.30)/(8.36)'s delta at k from
         below. A plan whose z_k moves less than share * bound - ROW_MARGIN from z_k|t-1 satisfies that other's
         row (8.32)/(8.38) at k (and its k = 0 condition), since |h'(z_k - z_k|t-1)| <= |z_k - z_k|t-1|; the same
-        bound on |z~ - z~_t-1| covers its rows (8.44)/(8.47) on z~.
+        bound on |z~ - z~_t-1| covers its rows (8.44)/(8.47) on z~. The neighbours' plans are read straight from
+        their messages (no row buffers are written).
         """
-        own_pos, own_var, zt, o, centres, var_o, tilde, sign, dist, f, share, zbar_f = others
-        gap = own_pos[None] - centres                                                        # (o, N, 2)
-        var = own_var[None] + var_o
-        reach = np.sqrt((gap * gap).sum(axis=2)) * self._cos_face - dist[:, None] \
-            - f[:, None] * np.sqrt(np.maximum(var[:, :, 0] + var[:, :, 2], 0.0))
-        move = (share[:, None] * reach).min(axis=0) - ROW_MARGIN - FAR_SLACK                   # (N,)
-        dz = zt - tilde
-        move_z = float((share * (np.sqrt((dz * dz).sum(axis=1)) * self._cos_face - dist - zbar_f.max(axis=1))).min()) \
-            - ROW_MARGIN - FAR_SLACK
+        d = self.design
+        N = d.N
+        own_pos, own_var = self._window(self._own)
+        zt = self._own.z_tilde
+        move = np.full(N, np.inf)
+        move_z = np.inf
+        no = self._o_count
+        if no:                                     # obstacles: constant centres, no variance, share 1
+            m, mz = self._room(own_pos, own_var, zt, self._o_centres[:no], 0.0, self._o_tilde[:no],
+                               self._o_dist[:no], d.f_obstacle, 1.0, self._zbar_max_obstacle)
+            move, move_z = np.minimum(move, m), min(move_z, mz)
+        nb = len(self._heard)
+        if nb:
+            if not self._all_fresh:
+                return None
+            V = (next(iter(self._heard.values()))[0][None] if nb == 1
+                 else np.array([v for v, _ in self._heard.values()]))
+            L2 = 2 + 2 * (N + 1)
+            m, mz = self._room(own_pos, own_var, zt, V[:, 2:L2].reshape(nb, N + 1, 2)[:, 1:],
+                               V[:, L2:-1].reshape(nb, N + 1, 3)[:, 1:], V[:, :2], d.radius + V[:, -1], d.f_pair,
+                               0.5, self._zbar_max_pair)
+            move, move_z = np.minimum(move, m), min(move_z, mz)
         if move.min() < FAR_MOVE or move_z < FAR_MOVE:
             return None
         return own_pos, zt, move * move, move_z * move_z
 
+    def _room(self, own_pos, own_var, zt, centres, var_o, tilde, dist, f, share, zbar_max):
+        """(how far z_k may move, k = 0..N-1; how far z~ may move) before a row of these others can bind."""
+        gap = own_pos[None] - centres                                                        # (o, N, 2)
+        var = own_var[None] + var_o
+        reach = np.sqrt((gap * gap).sum(axis=2)) * self._cos_face - np.asarray(dist)[:, None] \
+            - f * np.sqrt(np.maximum(var[:, :, 0] + var[:, :, 2], 0.0))
+        move = (share * reach).min(axis=0) - ROW_MARGIN - FAR_SLACK                            # (N,)
+        dz = zt - tilde
+        reach_z = np.sqrt((dz * dz).sum(axis=1)) * self._cos_face - dist - zbar_max
+        return move, float((share * reach_z).min()) - ROW_MARGIN - FAR_SLACK
+
     def _within(self, far, theta, x0) -> bool:
-        """True when the plan (theta, x_bar_t) moves less than the bounds of :meth:`_far_from_all`."""
+        """True when the plan (theta, x_bar_t) moves less than the bounds of :meth:`_far_bounds`."""
         own_pos, zt, move2, move_z2 = far
         N = self.design.N
         step = (self._pos_G_flat[:2 * N] @ theta + self._pos_G0_flat[:2 * N] @ x0).reshape(N, 2) - own_pos
@@ -658,6 +686,7 @@ class SDPCAgent(RemoteStep):
         self._o_share[:no] = 1.0
         self._o_zbar_f = np.tile(self._zbar_pair * d.f_pair, (others, 1))
         self._o_zbar_f[:no] = self._zbar_faces * d.f_obstacle
+        self._o_count = no
         del r
 
     def _goal_terms(self, goal):
