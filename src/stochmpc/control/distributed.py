@@ -43,17 +43,13 @@ class Numbers(tuple):
     """
 
     def __new__(cls, values):
-        arr = np.array(values, dtype=float)
-        arr.flags.writeable = False
-        obj = super().__new__(cls, arr.tolist())
-        obj.array = arr
-        return obj
+        return cls.adopt(np.array(values, dtype=float))
 
     @classmethod
     def adopt(cls, arr: np.ndarray) -> Numbers:
         """The numbers of ``arr`` without a copy: ``arr`` becomes read-only (its owner hands it over)."""
         arr.flags.writeable = False
-        obj = super().__new__(cls, arr.tolist())
+        obj = tuple.__new__(cls, arr.tolist())
         obj.array = arr
         return obj
 

@@ -366,6 +366,11 @@ class SDPCAgent(RemoteStep):
             raise InputError("inbox", f"robot {self.name!r} at step {self.t} got a message of step {step}")
         raise InputError("inbox", f"robot {self.name!r} got a plan of {len(values)} numbers")
 
+    def _heard_plans(self, nb: int) -> np.ndarray:
+        """Every heard neighbour's plan as one (nb, L) array (one plan: a view, no stack)."""
+        heard = self._heard.values()
+        return next(iter(heard))[0][None] if nb == 1 else np.array([v for v, _ in heard])
+
     def _window(self, plan: Plan) -> tuple[np.ndarray, np.ndarray]:
         """A plan's positions and variances for t..t+N-1, shifted by its age (the last entry held)."""
         N = self.design.N
@@ -484,8 +489,7 @@ class SDPCAgent(RemoteStep):
         if nb:
             if not self._all_fresh:
                 return None
-            V = (next(iter(self._heard.values()))[0][None] if nb == 1
-                 else np.array([v for v, _ in self._heard.values()]))
+            V = self._heard_plans(nb)
             L2 = 2 + 2 * (N + 1)
             m, mz = self._room(own_pos, own_var, zt, V[:, 2:L2].reshape(nb, N + 1, 2)[:, 1:],
                                V[:, L2:-1].reshape(nb, N + 1, 3)[:, 1:], V[:, :2], d.radius + V[:, -1], d.f_pair,
@@ -564,8 +568,7 @@ class SDPCAgent(RemoteStep):
                                         self._o_zbar_f[:o])
         if nb:
             # every neighbour's plan at once: values (nb, L), windows shifted by each plan's age
-            V = (next(iter(self._heard.values()))[0][None] if nb == 1
-                 else np.array([v for v, _ in self._heard.values()]))
+            V = self._heard_plans(nb)
             L2 = 2 + 2 * (N + 1)
             last = self.t - 1
             if self._all_fresh:                                      # all plans from last step: entries 1..N
