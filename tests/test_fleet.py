@@ -390,10 +390,23 @@ def test_rows_do_not_depend_on_what_the_row_buffers_held_before():
     assert G.shape == G_.shape and np.array_equal(G, G_) and np.array_equal(b, b_) and np.array_equal(G0, G0_)
 
 
+def _same_document(a, b, rel=1e-9):
+    """Equal structure, counts and flags; numbers equal to ``rel`` (plans from QPs with and without rows that do
+    not bind agree to DAQP's round-off, not bit for bit)."""
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same_document(a[k], b[k], rel) for k in a)
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_same_document(x, y, rel) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or abs(a - b) <= rel * max(1.0, abs(a), abs(b))
+    return a == b
+
+
 def test_deciding_without_the_rows_of_far_robots_changes_no_decision(monkeypatch):
-    """The shortcut of SDPCAgent._far_bounds must give the very document the full rows give, bit for bit; and its
-    bounds must hold in the worst direction: a plan that moves z_k by the whole bound against a row's face still
-    satisfies that row, at every k, for every far robot, and on z~."""
+    """The shortcut of SDPCAgent._split_far (the rows of far robots left out, the plan checked against their
+    bounds) must give the document the full rows give: the same strategies, collisions and goals, the numbers to
+    round-off. Its bounds must hold in the worst direction: a plan that moves z_k by the whole bound against a
+    row's face still satisfies that row, at every k, for every far robot, and on z~."""
     from stochmpc.control.stochastic_tracking import SDPCAgent
 
     def document(screens):
@@ -401,7 +414,9 @@ def test_deciding_without_the_rows_of_far_robots_changes_no_decision(monkeypatch
         doc = run_case(builtin_case("fleet-swap-8"), "dpsmpc-tracking", runs=2, workers=1).document
         return {k: v for k, v in doc.items() if "time" not in k}
 
-    assert document(True) == document(False)
+    screened, full = document(True), document(False)
+    assert screened["strategy_counts"] == full["strategy_counts"]
+    assert _same_document(screened, full)
 
     _, sc = scenario_for(builtin_case("fleet-swap-8"), "dpsmpc-tracking", steps=40)
     agents = [f() for f in sc.agent_factories]
@@ -417,18 +432,87 @@ def test_deciding_without_the_rows_of_far_robots_changes_no_decision(monkeypatch
             probe = copy.deepcopy(a)
             probe._read(inbox)
             others = probe._others()
-            far = probe._far_bounds()
-            if far is not None:
-                own_pos, zt, move2, move_z2 = far
+            split = probe._split_far()
+            if split is not None and split[4].any():
+                own_pos, zt, move, move_z, far = split
+                move, move_z, far = move.copy(), move_z.copy(), far.copy()
                 probe._rows_from(others)
                 faces, b, az, bz = probe._avoid                      # (o, N, 2), (o, N), (o, 2), (o,)
-                worst = (faces * own_pos[None]).sum(axis=2) - np.sqrt(move2)[None]
-                assert np.all(worst >= b)
-                assert np.all(az @ zt - np.sqrt(move_z2) >= bz)
-                checked += 1
+                worst = (faces * own_pos[None]).sum(axis=2) - move  # every far other, k = 0..N-1
+                assert np.all(worst[far] >= b[far])
+                assert np.all((az * zt).sum(axis=1)[far] - move_z[far] >= bz[far])
+                checked += int(far.sum())
             u, out = a.step(x[i], inbox)
             d = a.design
             x[i] = d.A @ x[i] + d.B @ u
             new_outs.append(out[0])
         outs = new_outs
     assert checked > 100
+
+
+def _reference_other_rows(agent, others, best, lz):
+    """(8.30)-(8.32), (8.36)-(8.38) and (8.42)-(8.47) written out in numpy, as the thesis states them, for the
+    faces ``best`` (o, N) and ``lz`` (o,): the oracle of the compiled kernel. Also the margins of every face."""
+    d = agent.design
+    N, H = d.N, d.faces
+    own_pos, own_var, zt, o, centres, var_o, tilde, sign, dist, f, share, zbar_f, flip = others
+    gap = sign[:, None, None] * (own_pos[None] - centres)                                   # (o, N, 2)
+    Z = own_var[None] + var_o                                                               # (o, N, 3) packed
+    hZh = H[:, 0] ** 2 * Z[..., 0, None] + 2 * H[:, 0] * H[:, 1] * Z[..., 1, None] + H[:, 1] ** 2 * Z[..., 2, None]
+    delta = gap @ H.T - dist[:, None, None] - f[:, None, None] * np.sqrt(np.maximum(hZh, 0))  # (8.30), (8.36)
+    top = np.take_along_axis(delta, best[..., None], 2)[..., 0]
+    slack = share[:, None] * top
+    a = sign[:, None, None] * H[best]                                                         # (o, N, 2)
+    bvals = (a * own_pos[None]).sum(axis=2) - slack + np.clip(slack, 0, 2e-6)
+    cells = (best + flip[:, None]) * (N + 1) + np.arange(N)
+    G = agent._face_G_signed[cells[:, 1:].ravel()]
+    G0 = agent._face_G0_signed[cells[:, 1:].ravel()]
+    b = -bvals[:, 1:].ravel()
+    dz = sign[:, None] * ((zt - tilde) @ H.T) - dist[:, None] - zbar_f
+    az = agent._faces_signed[lz + flip]
+    bz = az @ zt - share * dz[np.arange(o), lz] + 2e-6
+    Gz = np.zeros((o, G.shape[1]))
+    Gz[:, agent._nv:] = agent._faces_signed_w_neg[lz + flip]
+    rows = (np.vstack([G, Gz]), np.concatenate([b, -bz]), np.vstack([G0, np.zeros((o, G0.shape[1]))]),
+            -agent._face_G0_signed[cells[:, 0]], bvals[:, 0] - 2e-6)
+    return rows, delta, dz
+
+
+def test_compiled_rows_of_the_others_are_the_thesis_rows():
+    """The compiled kernel picks a face of largest margin (8.31)/(8.37) (on the circle's symmetric start two faces
+    tie to round-off: either is the thesis' face) and gives the rows the formulas give for it, on the 8-robot swap
+    with a plan lost now and then (plans of different ages, both orientations) and an obstacle in the middle."""
+    from stochmpc.control.stochastic_tracking import ROW_MARGIN
+
+    assert ROW_MARGIN == 2e-6
+    t = builtin_table("fleet-swap-8")
+    t["robots"]["obstacles"] = [{"centre": [0.0, 0.0], "radius": 3.0}]
+    _, sc = scenario_for(case_from_dict(t, "fleet-swap-8"), "dpsmpc-tracking", steps=60)
+    agents = [f() for f in sc.agent_factories]
+    x = sc.x0.reshape(len(agents), -1).copy()
+    outs = [a.initial_outbox()[0] for a in agents]
+    rng = np.random.default_rng(0)
+    checked = 0
+    for _ in range(60):
+        new_outs = []
+        for i, a in enumerate(agents):
+            inbox = [m._replace(receiver=i) for j, m in enumerate(outs) if j != i and rng.random() > 0.2]
+            probe = copy.deepcopy(a)
+            probe._read(inbox)
+            others = probe._others()
+            rows = probe._rows_from(others)
+            o = others[3]
+            best, lz = probe._best_face[:o].copy(), probe._best_z[:o].copy()
+            ref, delta, dz = _reference_other_rows(probe, others, best, lz)
+            assert np.all(np.take_along_axis(delta, best[..., None], 2)[..., 0] >= delta.max(axis=2) - 1e-9)
+            assert np.all(dz[np.arange(o), lz] >= dz.max(axis=1) - 1e-9)
+            r0 = probe._r_fixed
+            for got, want in zip((rows[0][r0:], rows[1][r0:], rows[2][r0:], rows[6], rows[7]), ref):
+                np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+            checked += 1
+            u, out = a.step(x[i], inbox)
+            d = a.design
+            x[i] = d.A @ x[i] + d.B @ u
+            new_outs.append(out[0])
+        outs = new_outs
+    assert checked == 60 * len(agents)

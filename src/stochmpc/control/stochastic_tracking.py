@@ -27,6 +27,7 @@ import numpy as np
 
 from .._checks import InputError
 from ..design.stochastic_tracking import SDPCAgentDesign
+from ._fleet_kernels import far_room, other_rows
 from .base import InfeasibleStart, RemoteStep, SetpointSchedule, StepInfo, accept_design, adopt_offline
 from .distributed import Message, Numbers
 from .qp import prediction_matrices
@@ -39,6 +40,8 @@ EQUALITY = 5          # DAQP sense: active and immutable (an equality row)
 FAR_MOVE = 0.5        # an other counts as far when a plan may move this much before any of its rows can bind
 FAR_PAUSE = 5         # steps without that test after it failed (in a crowd it costs and never decides)
 FAR_SLACK = 1e-6      # what the bound keeps back, so that the rows' residuals computed in floating point stay <= 0
+SDP_TOL = 1e-7        # the largest row or LMI violation of an inaccurate SDP point that is still admitted
+SDP_RETRY = {"static_regularization_constant": 1e-7}    # Clarabel's second try at an SDP (default 1e-8)
 _UNDECIDED = object()  # _best on the fixed rows alone could not decide: build every row
 
 
@@ -150,6 +153,14 @@ class SDPCAgent(RemoteStep):
         S = np.hstack([np.zeros((p, nv)), np.eye(p)])
         H += 2 * S.T @ d.T @ S
         self._H, self._Fx, self._Yx = 0.5 * (H + H.T), Fx, Yx
+        # DAQP solves the QP in whitened variables phi = R theta (H = R'R): its Hessian is then the identity, and
+        # DAQP skips the O(m nth^2) product M = G R^-1 it would form at every solve, the rows' tables being
+        # whitened once here
+        self._R = np.linalg.cholesky(self._H).T
+        self._Ri = np.linalg.solve(self._R, np.eye(nth))
+        self._Ri = np.triu(self._Ri)                 # exactly upper triangular: z~ rows stay on the last p columns
+        self._RiT = np.ascontiguousarray(self._Ri.T)
+        self._I = np.eye(nth)
         self._Fg = -2 * S.T @ d.T
         # J_v (8.11b) = tr(Lam X_t) + c0 with X_k = F^k X_t F^k' + X0_k
         F = d.A + d.B @ d.K
@@ -236,9 +247,10 @@ class SDPCAgent(RemoteStep):
         self._fixed_G, self._fixed_G0, self._fixed_b = np.vstack(fixed_G), np.vstack(fixed_G0), np.concatenate(fixed_b)
         H = d.faces
         self._face_q = np.vstack([H[:, 0] ** 2, 2 * H[:, 0] * H[:, 1], H[:, 1] ** 2])        # (3, r)
-        self._HT = np.ascontiguousarray(H.T)
         self._cos_face = float(np.cos(np.pi / max(H.shape[0], 3)))   # max_h h'd >= |d| cos(pi / r), unit normals
         self._faces_signed = np.concatenate([H, -H])              # row face + r: the face with the sign -1
+        # the same on z~, whitened (a robot in the plane only: no faces otherwise)
+        self._faces_signed_w_neg = -self._faces_signed @ self._Ri[nv:, nv:] if p == 2 else np.zeros((0, p))
         self._zbar_pair = np.sqrt(np.maximum(2 * self._Zbar_packed @ self._face_q, 0))      # identical robots
         # the largest steady-state spread over the faces, times f (the z~ rows' term in _far_bounds)
         self._zbar_max_pair = float((self._zbar_pair * d.f_pair).max()) if self._zbar_pair.size else 0.0
@@ -258,12 +270,9 @@ class SDPCAgent(RemoteStep):
         else:
             self._face_G, self._face_G0 = np.zeros((0, N + 1, nth)), np.zeros((0, N + 1, n))
         self._ks = np.arange(N)
-        # the same tables for both orientations, flat: row (face + r [sign -1]) (N + 1) + k; and -G0 for k = 0
-        r_ = self._face_G.shape[0]
-        self._face_G_signed = np.concatenate([self._face_G, -self._face_G]).reshape(-1, nth)
+        # the same tables for both orientations, flat: row (face + r [sign -1]) (N + 1) + k
+        self._face_G_signed = np.concatenate([self._face_G, -self._face_G]).reshape(-1, nth) @ self._Ri   # whitened
         self._face_G0_signed = np.concatenate([self._face_G0, -self._face_G0]).reshape(-1, n)
-        self._face_G0_neg = -self._face_G0_signed
-        self._kr = self._ks * r_                          # (k, face) -> k r + face in the (N, r) projections
         self._pos_G_flat = self._pos_G.reshape(-1, nth)
         self._pos_G0_flat = self._pos_G0.reshape(-1, n)
         if p == 2:
@@ -296,7 +305,15 @@ class SDPCAgent(RemoteStep):
         HiEtS, EHi = Hi @ E.T @ Sk, E @ Hi
         self._Lx = -Hi @ self._Fx + HiEtS @ (-self._eq_G0 + EHi @ self._Fx)
         self._Lg = (-Hi + HiEtS @ EHi) @ self._Fg
-        self._LF_x, self._LF_g = np.vstack([self._Lx, self._Fx]), np.vstack([self._Lg, self._Fg])
+        # one map of (x_bar_t, goal) gives, for the relaxed optimum: theta*, phi* = R theta*, the QP's linear term
+        # in phi, its mean positions k = 0..N-1 and its fixed rows' left-hand sides (tightening and b apart)
+        P, P0 = self._pos_G_flat[:p * N], self._pos_G0_flat[:p * N]
+        self._nf = self._fixed_G.shape[0]
+        self._W_x = np.vstack([self._Lx, self._R @ self._Lx, self._RiT @ self._Fx, P @ self._Lx + P0,
+                               self._fixed_G @ self._Lx + self._fixed_G0])
+        self._W_g = np.vstack([self._Lg, self._R @ self._Lg, self._RiT @ self._Fg, P @ self._Lg,
+                               self._fixed_G @ self._Lg])
+        self._w_slices = (3 * nth, 3 * nth + p * N, 3 * nth + p * N + self._nf)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -398,10 +415,13 @@ class SDPCAgent(RemoteStep):
         at_goal = self._goal_terms(goal)          # the goal's share of theta*, f and the cost: once per step
         best = _UNDECIDED
         if self.SCREENS_FAR_OTHERS and self.t >= self._near_until and (self._heard or self._o_count):
-            far = self._far_bounds()
-            if far is not None:                    # decided on the fixed rows alone, or undecided
-                best = self._best(self._fixed_rows(), candidates, goal, at_goal, far)
-            if best is _UNDECIDED:                 # among others: the full rows for the next few steps too
+            split = self._split_far()
+            if split is not None and split[4].any():    # decided without the far others' rows, or undecided
+                own_pos, zt, move, move_z, far = split
+                bounds = (own_pos, zt, np.square(move[far].min(axis=0)), float(move_z[far].min()) ** 2)
+                rows = self._fixed_rows() if far.all() else self._rows_from(self._others(), ~far)
+                best = self._best(rows, candidates, goal, at_goal, bounds)
+            if best is _UNDECIDED:                 # in a crowd: every row for the next few steps too
                 self._near_until = self.t + FAR_PAUSE
         if best is _UNDECIDED:
             best = self._best(self._rows(), candidates, goal, at_goal)
@@ -438,85 +458,99 @@ class SDPCAgent(RemoteStep):
         """
         d = self.design
         G, b0, G0, tight_q, tight_s, tight_f, first_a, first_b = rows
+        ne, nt, nf = d.n, tight_q.shape[0], self._nf
+        others = G.shape[0] > ne + nf                 # rows of others after the fixed ones (b0, G0 on x_bar_t)
         best = None
         threshold = first_b - (ROW_TOL + 1e-9 * float(abs(first_b).max())) if first_b.size else None
         for name, x0, Xt in candidates:
             # the k = 0 coupling rows hold x_bar_t alone: conditions on the initialisation, not QP rows
             if threshold is not None and (first_a @ x0 < threshold).any():
                 continue
-            free, bound, f, jx = self._equality_optimum(x0, Xt, at_goal)
+            tight = (self._tight_s1 if Xt is self._zero_tri and tight_s is self._tight_s
+                     else np.sqrt(np.maximum(tight_q @ Xt + tight_s, 0.0)) * tight_f) if nt else None
+            theta, phi, bound, ft, jx, fixed_ok, pos = self._equality_optimum(x0, Xt, tight, at_goal)
             if best is not None and bound >= best[1]:
                 continue                       # not even its relaxation beats the candidate already found
-            b = b0 - G0 @ x0
-            nt = tight_q.shape[0]
-            ne = d.n                                  # rows 0..n-1: the terminal equality
-            if nt:
-                b[ne:ne + nt] -= (self._tight_s1 if Xt is self._zero_tri and tight_s is self._tight_s
-                                  else np.sqrt(np.maximum(tight_q @ Xt + tight_s, 0.0)) * tight_f)
-            if (G[ne:] @ free - b[ne:]).max() <= 0 and (far is None or self._within(far, free, x0)):
-                sol = (free, bound)            # the relaxation's optimum is admissible: it is the optimum
-            elif far is not None:
-                return _UNDECIDED
+            admissible = fixed_ok and (not others or (G[ne + nf:] @ phi + G0[ne + nf:] @ x0 - b0[ne + nf:]).max() <= 0)
+            if admissible and (far is None or self._within(far, theta, pos)):
+                sol = (theta, bound)           # the relaxation's optimum is admissible: it is the optimum
+            elif far is not None and admissible:
+                return _UNDECIDED              # it moves too far for the bounds: the others' rows may bind
             else:
-                sol = self._solve(G, b, x0, Xt, goal, f, jx + at_goal[2])
+                b = b0 - G0 @ x0
+                if nt:
+                    b[ne:ne + nt] -= tight
+                sol = self._solve(G, b, x0, Xt, goal, ft, jx + at_goal[2])
+                # on the fixed rows alone (far): the optimum of the relaxation decides when it stays within every
+                # other's bound, since it then satisfies their rows too; no solution here is none there either
+                if far is not None and sol is not None and not self._within(far, sol[0], self._positions(sol[0], x0)):
+                    return _UNDECIDED
             if sol is not None and (best is None or sol[1] < best[1]):
                 best = (name, sol[1], sol[0], x0, Xt)
         return best
 
-    def _far_bounds(self):
-        """Bounds within which a plan satisfies every other's rows, or None when some other is near (or a plan
-        heard is older than the last step).
+    def _split_far(self):
+        """Per other (obstacles first, then the neighbours heard): how far the plan may move before a row of that
+        other can bind, and which others are far; None when a plan heard is older than the last step.
 
         For unit normals h of the r-gon, max_h h'd >= |d| cos(pi / r) and h' Z h <= tr Z, so
         |z_k|t-1 - c_k| cos(pi / r) - (r_i + r_j) - f sqrt(tr(Z_i + Z_j)) bounds (8.30)/(8.36)'s delta at k from
         below. A plan whose z_k moves less than share * bound - ROW_MARGIN from z_k|t-1 satisfies that other's
         row (8.32)/(8.38) at k (and its k = 0 condition), since |h'(z_k - z_k|t-1)| <= |z_k - z_k|t-1|; the same
-        bound on |z~ - z~_t-1| covers its rows (8.44)/(8.47) on z~. The neighbours' plans are read straight from
-        their messages (no row buffers are written).
+        bound on |z~ - z~_t-1| covers its rows (8.44)/(8.47) on z~. An other is far when the plan may move
+        FAR_MOVE at every k and on z~. The neighbours' plans are read straight from their messages.
+
+        Returns (own positions k = 0..N-1 of the previous plan, its z~, the moves (o, N), the moves of z~ (o,),
+        far (o,)).
         """
         d = self.design
         N = d.N
+        nb = len(self._heard)
+        if nb and not self._all_fresh:
+            return None
         own_pos, own_var = self._window(self._own)
         zt = self._own.z_tilde
-        move = np.full(N, np.inf)
-        move_z = np.inf
         no = self._o_count
+        o = no + nb
+        if o > self._cap:
+            self._allocate(o)
+        move, move_z = self._move[:o], self._move_z[:o]
+        keep = ROW_MARGIN + FAR_SLACK
         if no:                                     # obstacles: constant centres, no variance, share 1
-            m, mz = self._room(own_pos, own_var, zt, self._o_centres[:no], 0.0, self._o_tilde[:no],
-                               self._o_dist[:no], d.f_obstacle, 1.0, self._zbar_max_obstacle)
-            move, move_z = np.minimum(move, m), min(move_z, mz)
-        nb = len(self._heard)
+            far_room(own_pos, own_var, zt, self._o_centres[:no], self._o_var[:no], self._o_tilde[:no],
+                     self._o_dist[:no], self._o_f[:no], self._o_share[:no], self._o_zbar_max[:no], self._cos_face,
+                     keep, move[:no], move_z[:no])
         if nb:
-            if not self._all_fresh:
-                return None
             V = self._heard_plans(nb)
             L2 = 2 + 2 * (N + 1)
-            m, mz = self._room(own_pos, own_var, zt, V[:, 2:L2].reshape(nb, N + 1, 2)[:, 1:],
-                               V[:, L2:-1].reshape(nb, N + 1, 3)[:, 1:], V[:, :2], d.radius + V[:, -1], d.f_pair,
-                               0.5, self._zbar_max_pair)
-            move, move_z = np.minimum(move, m), min(move_z, mz)
-        if move.min() < FAR_MOVE or move_z < FAR_MOVE:
+            far_room(own_pos, own_var, zt, V[:, 2:L2].reshape(nb, N + 1, 2)[:, 1:],
+                     V[:, L2:-1].reshape(nb, N + 1, 3)[:, 1:], V[:, :2], d.radius + V[:, -1], self._o_f[no:o],
+                     self._half[:nb], self._o_zbar_max[no:o], self._cos_face, keep, move[no:], move_z[no:])
+        far = (move.min(axis=1) >= FAR_MOVE) & (move_z >= FAR_MOVE)
+        return own_pos, zt, move, move_z, far
+
+    def _far_bounds(self):
+        """Bounds within which a plan satisfies every other's rows (own positions, z~, squared moves per k, squared
+        move of z~), or None when some other is near (or a plan heard is older than the last step)."""
+        split = self._split_far()
+        if split is None or not split[4].all():
             return None
-        return own_pos, zt, move * move, move_z * move_z
+        own_pos, zt, move, move_z, _ = split
+        return own_pos, zt, np.square(move.min(axis=0, initial=np.inf)), float(move_z.min(initial=np.inf)) ** 2
 
-    def _room(self, own_pos, own_var, zt, centres, var_o, tilde, dist, f, share, zbar_max):
-        """(how far z_k may move, k = 0..N-1; how far z~ may move) before a row of these others can bind."""
-        gap = own_pos[None] - centres                                                        # (o, N, 2)
-        var = own_var[None] + var_o
-        reach = np.sqrt((gap * gap).sum(axis=2)) * self._cos_face - np.asarray(dist)[:, None] \
-            - f * np.sqrt(np.maximum(var[:, :, 0] + var[:, :, 2], 0.0))
-        move = (share * reach).min(axis=0) - ROW_MARGIN - FAR_SLACK                            # (N,)
-        dz = zt - tilde
-        reach_z = np.sqrt((dz * dz).sum(axis=1)) * self._cos_face - dist - zbar_max
-        return move, float((share * reach_z).min()) - ROW_MARGIN - FAR_SLACK
-
-    def _within(self, far, theta, x0) -> bool:
-        """True when the plan (theta, x_bar_t) moves less than the bounds of :meth:`_far_bounds`."""
+    def _within(self, far, theta, pos) -> bool:
+        """True when the plan (theta; its mean positions ``pos``, k = 0..N-1 stacked) moves less than the bounds of
+        :meth:`_far_bounds`."""
         own_pos, zt, move2, move_z2 = far
-        N = self.design.N
-        step = (self._pos_G_flat[:2 * N] @ theta + self._pos_G0_flat[:2 * N] @ x0).reshape(N, 2) - own_pos
+        step = pos - own_pos.reshape(-1)
+        step *= step
         dz = theta[self._nv:] - zt
-        return bool(((step * step).sum(axis=1) <= move2).all() and dz @ dz <= move_z2)
+        return bool(dz @ dz <= move_z2 and (step.reshape(-1, 2).sum(axis=1) <= move2).all())
+
+    def _positions(self, theta, x0) -> np.ndarray:
+        """The plan's mean positions k = 0..N-1, stacked."""
+        n = self._w_slices[1] - self._w_slices[0]
+        return self._pos_G_flat[:n] @ theta + self._pos_G0_flat[:n] @ x0
 
     def _record(self, theta, x0, Xt) -> None:
         """The plan this step broadcasts: z~, the mean positions and the output variances over t..t+N."""
@@ -593,68 +627,28 @@ class SDPCAgent(RemoteStep):
             sign[no:] = self._sign_cache
             self._o_flip[no:o] = self._flip_cache
             dist[no:] = d.radius + V[:, -1]
-        return own_pos, own_var, zt, o, centres, var_o, tilde, sign, dist, f, share, zbar_f
+        return own_pos, own_var, zt, o, centres, var_o, tilde, sign, dist, f, share, zbar_f, self._o_flip[:o]
 
-    def _rows_from(self, others):
-        """:meth:`_rows` from the others' arrays of :meth:`_others`."""
-        d = self.design
-        N = d.N
-        H = d.faces
-        own_pos, own_var, zt, o, centres, var_o, tilde, sign, dist, f, share, zbar_f = others
-        s3 = sign[:, None, None]
-        r = H.shape[0]
-        proj = own_pos @ self._HT                                                            # (N, r)
-        # (8.30), (8.36): sign h'(z_i - z_j) - (r_i + r_j) - f sqrt(h' (Z_i + Z_j) h), every other, k and face h;
-        # in place, as 2-D products (batched small matmuls cost twice as much)
-        delta = (centres.reshape(-1, 2) @ self._HT).reshape(o, N, r)
-        np.subtract(proj, delta, out=delta)
-        delta *= s3
-        delta -= dist[:, None, None]
-        spread = ((own_var[None] + var_o).reshape(-1, 3) @ self._face_q).reshape(o, N, r)
-        np.maximum(spread, 0.0, out=spread)
-        np.sqrt(spread, out=spread)
-        spread *= f[:, None, None]
-        delta -= spread
-        best = delta.argmax(axis=2)                                                          # (8.31), (8.37)
-        # every gather below is one flat take: (other, k, face) -> index, the orientation's sign folded into
-        # the signed face tables built once
-        dbest = delta.ravel().take(best.ravel() + self._cell[:o * N]).reshape(o, N)
-        # a' (z_k - z_{k|t-1}) >= -share delta with a = sign h: rows -a' z_k <= -(a' z_{k|t-1} - share delta)
-        # the margin is asked only out of the share's own slack: a row never asks more than the previous plan gave,
-        # so the shifted previous plan stays admissible when the share is (nearly) zero
-        slack = share[:, None] * dbest
-        bvals = sign[:, None] * proj.ravel().take(best + self._kr) - slack + np.minimum(np.maximum(slack, 0.0),
-                                                                                         ROW_MARGIN)
-        face = best + self._o_flip[:o, None]                # the face in the signed tables (r.. 2r-1: sign -1)
-        tab = face * (N + 1) + self._ks                     # (o, N) rows of the signed (face, k) tables
-        first_a = self._face_G0_neg.take(tab[:, 0], axis=0)                                  # k = 0: on x_bar_t
-        first_b = bvals[:, 0] - ROW_MARGIN            # x_bar_t is not a decision: no margin to ask of it
-        # the rows on z~ with the steady-state variance (8.42)-(8.47)
-        dt = (zt - tilde) @ self._HT
-        dt *= sign[:, None]
-        dt -= dist[:, None]
-        dt -= zbar_f
-        lt = dt.argmax(axis=1)
-        az = self._faces_signed.take(lt + self._o_flip[:o], axis=0)                          # sign h of the best face
-        bz = az @ zt - share * dt.ravel().take(lt + self._cell[:o]) + ROW_MARGIN
+    def _rows_from(self, others, keep=None):
+        """:meth:`_rows` from the others' arrays of :meth:`_others` (only those where ``keep``, when given)."""
+        H = self.design.faces
+        own_pos, own_var, zt, o, centres, var_o, tilde, sign, dist, f, share, zbar_f, flip = others
+        if keep is not None:
+            idx = np.flatnonzero(keep)
+            o = len(idx)
+            centres, var_o, tilde, sign, dist, f, share, zbar_f, flip = (
+                a[idx] for a in (centres, var_o, tilde, sign, dist, f, share, zbar_f, flip))
+        r0 = self._r_fixed
+        # (8.30)-(8.32), (8.36)-(8.38) along the horizon and (8.42)-(8.47) on z~, compiled (see _fleet_kernels)
+        best, bvals, az, bz = self._best_face[:o], self._bvals[:o], self._az[:o], self._bz[:o]
+        first_a, first_b = self._first_a[:o], self._first_b[:o]
+        r2 = other_rows(own_pos, own_var, zt, centres, var_o, tilde, sign, dist, f, share, zbar_f, flip, H,
+                        self._face_G_signed, self._face_G0_signed, self._faces_signed_w_neg, self._faces_signed,
+                        ROW_MARGIN, self._Gb, self._G0b, self._bb, r0, self._nv, first_a, first_b, best, bvals,
+                        self._best_z[:o], az, bz)
         # the same rows in position space, a' z_bar_k >= b (k = 1..N-1) and a' z~ >= b, for the optimised variant
         if self.KEEPS_AVOIDANCE_ROWS:
-            self._avoid = (s3 * H[best], bvals, az, bz)
-        # into the buffers: [terminal equality (8.39); fixed rows; horizon rows k = 1..N-1; rows on z~]
-        r0 = self._r_fixed
-        r1 = r0 + o * (N - 1)
-        r2 = r1 + o
-        rows_k = tab[:, 1:].ravel()
-        # mode 'clip' writes straight into the buffer ('raise' buffers); the indices are in range by construction
-        self._face_G_signed.take(rows_k, axis=0, out=self._Gb[r0:r1], mode="clip")          # (o (N - 1), nth)
-        self._face_G0_signed.take(rows_k, axis=0, out=self._G0b[r0:r1], mode="clip")
-        self._bb[r0:r1] = -bvals[:, 1:].ravel()
-        # rows r1.. held other rows when there were more others (a robot left radio range, a plan expired): clear
-        # what a row on z~ does not use
-        self._Gb[r1:r2, :self._nv] = 0.0
-        self._Gb[r1:r2, self._nv:] = -az
-        self._G0b[r1:r2] = 0.0
-        self._bb[r1:r2] = -bz
+            self._avoid = (sign[:, None, None] * H[best], bvals.copy(), az.copy(), bz.copy())
         return (self._Gb[:r2], self._bb[:r2], self._G0b[:r2], self._tight_q, self._tight_s, self._tight_f,
                 first_a, first_b)
 
@@ -667,12 +661,14 @@ class SDPCAgent(RemoteStep):
         self._Gb = np.zeros((rows, self._nth))
         self._G0b = np.zeros((rows, n))
         self._bb = np.zeros(rows)
-        self._Gb[:n], self._G0b[:n] = self._eq_G, self._eq_G0
-        self._Gb[n:n + nf], self._G0b[n:n + nf], self._bb[n:n + nf] = self._fixed_G, self._fixed_G0, self._fixed_b
+        # the rows of theta are kept whitened (rows of phi = R theta: G R^-1), as DAQP takes them
+        self._Gb[:n], self._G0b[:n] = self._eq_G @ self._Ri, self._eq_G0
+        self._Gb[n:n + nf], self._G0b[n:n + nf], self._bb[n:n + nf] = (self._fixed_G @ self._Ri, self._fixed_G0,
+                                                                       self._fixed_b)
         self._r_fixed = n + nf
         self._cap = others
         # the 'others': obstacles (constant) first, then room for neighbours (filled each step)
-        no, r = len(d.obstacle_radii), d.faces.shape[0]
+        no = len(d.obstacle_radii)
         self._o_centres = np.zeros((others, N, 2))
         self._o_centres[:no] = d.obstacles[:, None, :]
         self._o_var = np.zeros((others, N, 3))                 # the obstacles' own variance is zero
@@ -680,7 +676,6 @@ class SDPCAgent(RemoteStep):
         self._o_tilde[:no] = d.obstacles
         self._o_sign = np.ones(others)
         self._o_flip = np.zeros(others, dtype=np.intp)         # r where the sign is -1: the signed tables' half
-        self._cell = np.arange(others * N) * r                 # (other, k) -> the first of its r faces, flat
         self._o_dist = np.zeros(others)
         self._o_dist[:no] = d.radius + d.obstacle_radii
         self._o_f = np.full(others, d.f_pair)
@@ -690,27 +685,48 @@ class SDPCAgent(RemoteStep):
         self._o_zbar_f = np.tile(self._zbar_pair * d.f_pair, (others, 1))
         self._o_zbar_f[:no] = self._zbar_faces * d.f_obstacle
         self._o_count = no
-        del r
+        # the kernels' outputs: far test per other, and per other the face picked, the rows' values, the k = 0
+        # conditions and the rows on z~
+        self._move, self._move_z = np.zeros((others, N)), np.zeros(others)
+        self._half = np.full(others, 0.5)
+        self._o_zbar_max = np.full(others, self._zbar_max_pair)
+        self._o_zbar_max[:no] = self._zbar_max_obstacle
+        self._best_face, self._bvals = np.zeros((others, N), dtype=np.intp), np.zeros((others, N))
+        self._az, self._bz, self._best_z = np.zeros((others, 2)), np.zeros(others), np.zeros(others, dtype=np.intp)
+        self._first_a, self._first_b = np.zeros((others, n)), np.zeros(others)
 
     def _goal_terms(self, goal):
-        """(L_g goal | F_g goal, the set-point's share of theta* and f; goal' T goal), the same for both
-        initialisations of a step."""
-        return self._LF_g @ goal, goal, goal @ (self.design.T @ goal)
+        """(the set-point's share of every row of the relaxed optimum's map; goal; goal' T goal), the same for
+        both initialisations of a step."""
+        return self._W_g @ goal, goal, goal @ (self.design.T @ goal)
 
-    def _equality_optimum(self, x0, Xt, at_goal):
-        """The minimiser of (8.48) with the terminal equality (8.39) only, its value (J_m + J_v), the QP's linear
-        term f and x_bar_t' Y x_bar_t."""
-        tf = self._LF_x @ x0 + at_goal[0]                 # theta and f of the QP in one product each
-        theta, f = tf[:self._nth], tf[self._nth:]
-        jx = x0 @ (self._Yx @ x0)
-        val = 0.5 * (theta @ (self._H @ theta)) + f @ theta + jx + at_goal[2]      # x 0.5 is exact: same bits
-        return theta, float(val + self._lam @ Xt + self._c0), f, jx
+    def _equality_optimum(self, x0, Xt, tight, at_goal):
+        """The minimiser of (8.48) with the terminal equality (8.39) only, for the initialisation (x_bar_t, X_t)
+        whose input rows lose ``tight``.
 
-    def _solve(self, G, b, x0, Xt, goal, f=None, constant=None):
+        Returns theta, phi = R theta, its value J_m + J_v (a lower bound of the QP's), the QP's linear term in phi,
+        x_bar_t' Y x_bar_t, whether it satisfies the fixed rows, and its mean positions k = 0..N-1, all from one
+        product of the map built once.
+        """
+        nth, o = self._nth, self._w_slices
+        T = self._W_x @ x0
+        T += at_goal[0]
+        phi, ft = T[nth:2 * nth], T[2 * nth:3 * nth]
+        jx = float(x0 @ (self._Yx @ x0))
+        # in phi = R theta: 0.5 theta' H theta + f' theta = 0.5 |phi|^2 + ft' phi
+        bound = float((0.5 * phi + ft) @ phi) + jx + at_goal[2] + self._c0 + float(self._lam @ Xt)
+        fixed = T[o[1]:o[2]]
+        fixed -= self._fixed_b
+        if tight is not None:
+            fixed[:len(tight)] += tight
+        return T[:nth], phi, bound, ft, jx, not fixed.size or fixed.max() <= 0, T[o[0]:o[1]]
+
+    def _solve(self, G, b, x0, Xt, goal, ft=None, constant=None):
         """The QP (8.48) for one initialisation: (theta, J_m + J_v) or None when it has no solution.
 
-        ``G`` starts with the n rows of the terminal equality (8.39); their right-hand side in ``b`` is exact.
-        ``f`` and ``constant`` (x_bar_t' Y x_bar_t + goal' T goal), when the caller has them, save two products."""
+        ``G`` starts with the n rows of the terminal equality (8.39); their right-hand side in ``b`` is exact. Its
+        rows are those of phi = R theta (whitened). ``ft`` (the linear term in phi) and ``constant``
+        (x_bar_t' Y x_bar_t + goal' T goal), when the caller has them, save the products."""
         d = self.design
         neq = d.n
         sense = self._sense.get(b.size)
@@ -721,16 +737,19 @@ class SDPCAgent(RemoteStep):
             self._lower[b.size] = np.full(b.size, -1e30)
         lower = self._lower[b.size].copy()
         lower[:neq] = b[:neq]
-        if f is None:
-            f = self._Fx @ x0 + self._Fg @ goal
-        sol, fval, flag, _ = daqp.solve(self._H, f, G, b, lower, sense)
+        if ft is None:
+            ft = self._RiT @ (self._Fx @ x0 + self._Fg @ goal)
+        # DAQP reads every array as C-contiguous without checking (a column view would be read as its row)
+        ft, G, b = np.ascontiguousarray(ft), np.ascontiguousarray(G), np.ascontiguousarray(b)
+        sol, fval, flag, _ = daqp.solve(self._I, ft, G, b, lower, sense)      # in phi = R theta
         if flag not in (1, 2):
             return None
-        theta = np.asarray(sol)
-        res = G @ theta - b
+        phi = np.asarray(sol)
+        res = G @ phi - b
         scale = 1e-6 * max(1.0, float(abs(b).max()))
         if res.max() > scale or abs(res[:neq]).max() > scale:
             return None
+        theta = self._Ri @ phi
         if constant is None:
             constant = x0 @ self._Yx @ x0 + goal @ d.T @ goal
         jm = float(fval + constant)
@@ -851,18 +870,40 @@ class SDPCOptimisedAgent(SDPCAgent):
         self._p_A.value, self._p_b.value, self._p_Az.value, self._p_bz.value = A, b, Az, bz
         import warnings
 
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                self._sdp.solve(solver=cp.CLARABEL)
-        except cp.error.SolverError:
-            return None
-        if self._sdp.status != "optimal":
-            return None                         # an inaccurate SDP is not admitted: S1 or the shifted plan instead
+        # Clarabel's defaults first; where they stop short, once more with ten times its static regularisation,
+        # which on robots-swap ended every such SDP of 60 steps as 'optimal'
+        for options in ({}, SDP_RETRY):
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    self._sdp.solve(solver=cp.CLARABEL, **options)
+            except cp.error.SolverError:
+                continue
+            if self._sdp.status == "optimal" or self._sdp_point_admitted():
+                break
+        else:
+            return None                         # not admitted: S1 or the shifted plan instead
         ubar, z, X, G = self._sdp_vars
         K0 = G[0].value @ np.linalg.pinv(X0) if np.any(X0) else d.K
         value = float(self._sdp.value + goal @ d.T @ goal)
         return ubar.value, z.value, [X[k].value for k in range(1, N + 1)], K0, value
+
+    def _sdp_point_admitted(self) -> bool:
+        """True when Clarabel stopped short of its optimality tolerances ('optimal_inaccurate') at a point that
+        satisfies every row and LMI of the SDP to SDP_TOL.
+
+        Recursive feasibility and the chance constraints need a feasible plan, not an optimal one; the value only
+        decides between S1 and S2. On robots-swap with optimised gains about one SDP in thirteen ends so (the
+        objective is goal'Tgoal ~ 1e6 below the cost), and rejecting them all made the pair fall back to its
+        shifted plan when S1 did not hold either.
+        """
+        if self._sdp.status != "optimal_inaccurate":
+            return False
+        for con in self._sdp.constraints:
+            worst = np.max(con.violation())
+            if not np.isfinite(worst) or worst > SDP_TOL:
+                return False
+        return True
 
     def reset(self) -> None:
         super().reset()
@@ -996,6 +1037,9 @@ class SDPCCouplingAgent(SDPCAgent):
             len(D), N + 1, -1)                                                                # d' X_k d in pack(X_t)
         self._cs = np.array([[float(dr @ self._X0[k] @ dr) for k in range(N + 1)] for dr in D]).reshape(len(D), N + 1)
         self._cz = D @ d.Mx                                                                   # d' x~ = d' Mx z~
+        # the QP's rows are whitened (see SDPCAgent): the same rows in phi = R theta
+        self._cm_G_w = self._cm_G @ self._Ri
+        self._cz_w = np.hstack([np.zeros((len(D), self._nv)), self._cz]) @ self._Ri
         self._y_G = np.array([d.C @ pred.Gx[k] for k in range(N + 1)])
         self._y_G0 = np.array([d.C @ pred.Ox[k] for k in range(N + 1)])
         self._row_of = {int(l): r for r, l in enumerate(d.coupling_ids)}
@@ -1087,10 +1131,9 @@ class SDPCCouplingAgent(SDPCAgent):
         # slack step after step into infeasibility (it did, at 9 of 96 000 agent-steps, before the floor)
         rhs = m_own[:, 1:] + np.maximum(share[:, 1:] - ROW_MARGIN, 0.0)
         rhs_z = zt + np.maximum(share_z - ROW_MARGIN, 0.0)
-        Gk = self._cm_G[:, 1:N].reshape(-1, self._nth)
+        Gk = self._cm_G_w[:, 1:N].reshape(-1, self._nth)
         G0k = self._cm_G0[:, 1:N].reshape(-1, d.n)
-        Gz = np.zeros((nc, self._nth))
-        Gz[:, self._nv:] = self._cz
+        Gz = self._cz_w
         G = np.vstack([self._Gb[:r0], Gk, Gz])
         G0 = np.vstack([self._G0b[:r0], G0k, np.zeros((nc, d.n))])
         b0 = np.concatenate([self._bb[:r0], rhs.ravel(), rhs_z])
