@@ -120,3 +120,54 @@ def far_room(own_pos, own_var, zt, centres, var_o, tilde, dist, f, share, zbar_m
         dx = zt[0] - tilde[i, 0]
         dy = zt[1] - tilde[i, 1]
         move_z[i] = share[i] * (np.sqrt(dx * dx + dy * dy) * cos_face - dist[i] - zbar_max[i]) - keep
+
+
+@njit(cache=True)
+def relaxed_optimum(W, w_goal, x0, Yx, lam, Xt, nth, fixed_b, tight, first_fixed, out):  # pragma: no cover
+    """The relaxed optimum of (8.48) (terminal equality (8.39) only) for x_bar_t = ``x0``: ``out`` = W x0 + w_goal,
+    its blocks theta*, phi* = R theta*, the linear term in phi, positions and fixed rows' left-hand sides (see
+    ``SDPCAgent._build_offline``). Returns (0.5 |phi*|^2 + ft' phi* + x0' Y x0 + tr(Lam X_t) packed, the largest
+    residual of the fixed rows, whose first len(tight) rows lose ``tight``, x0' Y x0)."""
+    m, n = W.shape
+    for i in range(m):
+        acc = w_goal[i]
+        for j in range(n):
+            acc += W[i, j] * x0[j]
+        out[i] = acc
+    jx = 0.0
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += Yx[i, j] * x0[j]
+        jx += x0[i] * acc
+    value = jx
+    for i in range(nth):
+        p = out[nth + i]
+        value += (0.5 * p + out[2 * nth + i]) * p
+    for i in range(Xt.shape[0]):
+        value += lam[i] * Xt[i]
+    worst = -np.inf
+    nt = tight.shape[0]
+    for i in range(fixed_b.shape[0]):
+        v = out[first_fixed + i] - fixed_b[i]
+        if i < nt:
+            v += tight[i]
+        if v > worst:
+            worst = v
+    return value, worst, jx
+
+
+@njit(cache=True)
+def moves_within(pos, own_pos, z, zt, move2, move_z2):  # pragma: no cover - compiled
+    """True when the plan's positions ``pos`` (k = 0..N-1, stacked) stay within sqrt(move2[k]) of ``own_pos[k]``
+    and its z~ ``z`` within sqrt(move_z2) of ``zt`` (the far test, ``SDPCAgent._split_far``)."""
+    dx = z[0] - zt[0]
+    dy = z[1] - zt[1]
+    if dx * dx + dy * dy > move_z2:
+        return False
+    for k in range(own_pos.shape[0]):
+        dx = pos[2 * k] - own_pos[k, 0]
+        dy = pos[2 * k + 1] - own_pos[k, 1]
+        if dx * dx + dy * dy > move2[k]:
+            return False
+    return True

@@ -27,7 +27,7 @@ import numpy as np
 
 from .._checks import InputError
 from ..design.stochastic_tracking import SDPCAgentDesign
-from ._fleet_kernels import far_room, other_rows
+from ._fleet_kernels import far_room, moves_within, other_rows, relaxed_optimum
 from .base import InfeasibleStart, RemoteStep, SetpointSchedule, StepInfo, accept_design, adopt_offline
 from .distributed import Message, Numbers
 from .qp import prediction_matrices
@@ -314,6 +314,7 @@ class SDPCAgent(RemoteStep):
         self._W_g = np.vstack([self._Lg, self._R @ self._Lg, self._RiT @ self._Fg, P @ self._Lg,
                                self._fixed_G @ self._Lg])
         self._w_slices = (3 * nth, 3 * nth + p * N, 3 * nth + p * N + self._nf)
+        self._no_tight = np.zeros(0)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -542,10 +543,7 @@ class SDPCAgent(RemoteStep):
         """True when the plan (theta; its mean positions ``pos``, k = 0..N-1 stacked) moves less than the bounds of
         :meth:`_far_bounds`."""
         own_pos, zt, move2, move_z2 = far
-        step = pos - own_pos.reshape(-1)
-        step *= step
-        dz = theta[self._nv:] - zt
-        return bool(dz @ dz <= move_z2 and (step.reshape(-1, 2).sum(axis=1) <= move2).all())
+        return moves_within(pos, own_pos, theta[self._nv:], zt, move2, move_z2)
 
     def _positions(self, theta, x0) -> np.ndarray:
         """The plan's mean positions k = 0..N-1, stacked."""
@@ -709,17 +707,12 @@ class SDPCAgent(RemoteStep):
         product of the map built once.
         """
         nth, o = self._nth, self._w_slices
-        T = self._W_x @ x0
-        T += at_goal[0]
-        phi, ft = T[nth:2 * nth], T[2 * nth:3 * nth]
-        jx = float(x0 @ (self._Yx @ x0))
+        T = np.empty(self._W_x.shape[0])
         # in phi = R theta: 0.5 theta' H theta + f' theta = 0.5 |phi|^2 + ft' phi
-        bound = float((0.5 * phi + ft) @ phi) + jx + at_goal[2] + self._c0 + float(self._lam @ Xt)
-        fixed = T[o[1]:o[2]]
-        fixed -= self._fixed_b
-        if tight is not None:
-            fixed[:len(tight)] += tight
-        return T[:nth], phi, bound, ft, jx, not fixed.size or fixed.max() <= 0, T[o[0]:o[1]]
+        value, worst, jx = relaxed_optimum(self._W_x, at_goal[0], x0, self._Yx, self._lam, Xt, nth, self._fixed_b,
+                                           self._no_tight if tight is None else tight, o[1], T)
+        bound = value + (at_goal[2] + self._c0)
+        return T[:nth], T[nth:2 * nth], bound, T[2 * nth:3 * nth], jx, worst <= 0, T[o[0]:o[1]]
 
     def _solve(self, G, b, x0, Xt, goal, ft=None, constant=None):
         """The QP (8.48) for one initialisation: (theta, J_m + J_v) or None when it has no solution.
