@@ -5,14 +5,18 @@ their rows takes about forty array operations on arrays of o N r numbers; at o N
 microsecond of call overhead and little of arithmetic, so the row building alone was 60-70 us of a 250 us jam step.
 The same loops compiled (numba, cached on disk) take a third of that, and the far test a tenth.
 
-The kernels write into buffers the agent allocated once and return nothing the agent must copy. They follow the
-face choice of (8.31)/(8.37) exactly: the face of largest margin, the first one on a tie, as ``argmax``.
+The kernels write into buffers the agent allocated once and return nothing the agent must copy. The face of
+(8.31)/(8.37) is the face of largest margin; margins within TIE (1e-9 m) of each other count as equal and the face
+of lower index is kept. On the circle swaps the start is symmetric and two faces of a pair tie exactly. Which one
+the last bit of the arithmetic favoured decided how the robots set off, and with it the radio-range results.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+TIE = 1e-9       # margins (m) closer than this are equal: the face of lower index is kept
 
 
 @njit(cache=True)
@@ -25,6 +29,10 @@ def other_rows(own_pos, own_var, zt, centres, var_o, tilde, sign, dist, f, share
     Per other i and time k, with s the orientation sign, d = s (z_k|t-1 - c_k) and Z = Z_i + Z_j:
     delta_h = h'd - (r_i + r_j) - f sqrt(h' Z h) (8.30)/(8.36); the face of largest delta_h (8.31)/(8.37)
     gives the row -a' z_k <= -(a' z_k|t-1 - share delta + min(max(share delta, 0), margin)), a = s h.
+    The margin is asked only out of the share's own slack: a row never asks more than the previous plan gave, so
+    the shifted previous plan stays admissible when the share is (nearly) zero. Every row written is written
+    whole (the rows on z~ zero their first ``nv`` columns): the buffer's rows held other rows when there were more
+    others (a robot left radio range, a plan expired).
     """
     o = centres.shape[0]
     N = centres.shape[1]
@@ -50,7 +58,7 @@ def other_rows(own_pos, own_var, zt, centres, var_o, tilde, sign, dist, f, share
                 if q < 0.0:
                     q = 0.0
                 d = h0 * gx + h1 * gy - dist[i] - np.sqrt(q)                     # (8.30), (8.36)
-                if d > top:                                                       # (8.31), (8.37)
+                if d > top + TIE:                                                 # (8.31), (8.37)
                     top = d
                     pick = h
             slack = share[i] * top
@@ -78,7 +86,7 @@ def other_rows(own_pos, own_var, zt, centres, var_o, tilde, sign, dist, f, share
         pick = 0
         for h in range(r):
             d = s * (faces[h, 0] * dx + faces[h, 1] * dy) - dist[i] - zbar_f[i, h]
-            if d > top:
+            if d > top + TIE:
                 top = d
                 pick = h
         best_z[i] = pick

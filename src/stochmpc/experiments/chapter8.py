@@ -191,7 +191,13 @@ def exp_fig_8_7(ctx: Context) -> dict:
                       "rounding an obstacle cuts the chord and leaves it along its parabola, which the design "
                       "covers by a 0.8 cm margin on every radius (derived in the case file). Two robots closing "
                       "head-on at twice the speed cut a chord four times deeper; those grazes, where they happen, "
-                      "are between samples. " + NOTES)
+                      "are between samples. The start is symmetric about y = 40 (r3 on the axis, r1 and r2 and the "
+                      "obstacles mirrored), so at t = 0 two faces of r3's pairs tie exactly and (8.31) does not say "
+                      "which to take. The agents keep the face of lower index (margins within 1e-9 m count as "
+                      "equal): r3 sets off towards one side, meets r2 closer, and the pair grazes between samples "
+                      "in about one run in eight (up to 0.6 cm deep; the face of higher index moves the same to "
+                      "r1-r3). An earlier version, whose last bit of arithmetic broke the tie, had no graze in 50 "
+                      "runs. At the samples, on the linear model, there is none either way. " + NOTES)
 
 
 def _fleet_runs(ctx: Context, n: int, runs: int, **robots):
@@ -342,11 +348,15 @@ def exp_fleets(ctx: Context) -> dict:
                       "radio range (robots.comm_range) two robots can first hear each other when their plans, made "
                       "without each other, already conflict: (8.38) then has no candidate and the shifted plan is "
                       "applied. The rows with comm_range show it: a range shorter than a plan is long (30 m against "
-                      "plans of about 40 m) makes first contacts conflict, falls back and collides; at 1.5 plans "
-                      "(60 m) no step falls back and the collision frequency lies within the interval of all-to-all "
-                      "messages, because two plans that start 60 m apart rarely meet before the next messages. So "
-                      "choose comm_range above the distance two plans can close, "
-                      "at most twice a plan's length; the swaps use all-to-all messages; (4) a lost message leaves the "
+                      "plans of about 40 m) makes first contacts conflict and fall back; at 1.5 plans (60 m) no "
+                      "step falls back, because two plans that start 60 m apart rarely meet before the next "
+                      "messages. How often first contacts conflict depends on how the crowd sets off: the circle's "
+                      "start is symmetric, two faces of a pair tie exactly at t = 0, and (8.31) does not say which "
+                      "to take. The agents keep the face of lower index (margins within 1e-9 m count as equal); an "
+                      "earlier version, whose last bit of arithmetic broke the tie, gave 0.475 [0.32, 0.64] runs "
+                      "with a collision and 142 shifted-plan steps at 30 m over 40 runs. So choose comm_range above "
+                      "the distance two plans can close, at most twice a plan's length; the swaps use all-to-all "
+                      "messages; (4) a lost message leaves the "
                       "receiver with "
                       "the sender's plan of an earlier step, shifted, while the sender used the receiver's newest: "
                       "the two halves of (8.38) no longer add up. So a robot takes none of a pair's slack while it "
