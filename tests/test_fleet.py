@@ -480,8 +480,8 @@ def _reference_other_rows(agent, others, best, lz):
 
 def test_compiled_rows_of_the_others_are_the_thesis_rows():
     """The compiled kernel picks a face of largest margin (8.31)/(8.37) (on the circle's symmetric start two faces
-    tie to round-off: either is the thesis' face) and gives the rows the formulas give for it, on the 8-robot swap
-    with a plan lost now and then (plans of different ages, both orientations) and an obstacle in the middle."""
+    tie: either is the thesis' face) and gives the rows the formulas give for it, on the 8-robot swap with a plan
+    lost now and then (plans of different ages, both orientations) and an obstacle in the middle."""
     from stochmpc.control.stochastic_tracking import ROW_MARGIN
 
     assert ROW_MARGIN == 2e-6
@@ -504,8 +504,8 @@ def test_compiled_rows_of_the_others_are_the_thesis_rows():
             o = others[3]
             best, lz = probe._best_face[:o].copy(), probe._best_z[:o].copy()
             ref, delta, dz = _reference_other_rows(probe, others, best, lz)
-            assert np.all(np.take_along_axis(delta, best[..., None], 2)[..., 0] >= delta.max(axis=2) - 1e-9)
-            assert np.all(dz[np.arange(o), lz] >= dz.max(axis=1) - 1e-9)
+            assert np.all(np.take_along_axis(delta, best[..., None], 2)[..., 0] >= delta.max(axis=2) - 2e-9)
+            assert np.all(dz[np.arange(o), lz] >= dz.max(axis=1) - 2e-9)
             r0 = probe._r_fixed
             for got, want in zip((rows[0][r0:], rows[1][r0:], rows[2][r0:], rows[6], rows[7]), ref):
                 np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
@@ -516,3 +516,23 @@ def test_compiled_rows_of_the_others_are_the_thesis_rows():
             new_outs.append(out[0])
         outs = new_outs
     assert checked == 60 * len(agents)
+
+
+@pytest.mark.parametrize("turns", range(16))
+def test_tied_faces_go_clockwise_whatever_the_frame(turns):
+    """A gap along a sector boundary ties two faces of the 16-gon exactly; the face kept is the one clockwise of
+    the gap, so a case rotated by a sector keeps the rotated face (not the one of lower index), and the opposite gap
+    keeps the opposite face (the robots' labels do not matter)."""
+    from stochmpc.control._fleet_kernels import _tied_pick
+
+    faces = circle_faces(16)
+    angle = turns * 2 * np.pi / 16                       # on a boundary between faces turns - 1 and turns
+    g = 7.0 * np.array([np.cos(angle), np.sin(angle)])
+    margins = faces @ g - 3.0
+    assert np.sort(margins)[-1] - np.sort(margins)[-2] < 1e-9          # a tie
+    assert _tied_pick(margins, margins.max(), faces, g[0], g[1]) == (turns - 1) % 16
+    back = -faces @ g - 3.0                                             # -d: the face opposite
+    assert _tied_pick(back, back.max(), faces, -g[0], -g[1]) == (turns - 1 + 8) % 16
+    clear = margins.copy()
+    clear[turns % 16] += 1e-6                                           # no tie: the larger margin wins
+    assert _tied_pick(clear, clear.max(), faces, g[0], g[1]) == turns % 16

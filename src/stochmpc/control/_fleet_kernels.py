@@ -6,9 +6,14 @@ microsecond of call overhead and little of arithmetic, so the row building alone
 The same loops compiled (numba, cached on disk) take a third of that, and the far test a tenth.
 
 The kernels write into buffers the agent allocated once and return nothing the agent must copy. The face of
-(8.31)/(8.37) is the face of largest margin; margins within TIE (1e-9 m) of each other count as equal and the face
-of lower index is kept. On the circle swaps the start is symmetric and two faces of a pair tie exactly. Which one
-the last bit of the arithmetic favoured decided how the robots set off, and with it the radio-range results.
+(8.31)/(8.37) is the face of largest margin. Margins within TIE (1e-9 m) of each other count as equal, and of tied
+faces the one furthest clockwise from the pair's difference d is kept. Symmetric starts (the circle swaps, the
+parking case) make two faces tie exactly, and (8.31) does not say which to take; before this rule the last bit of
+the arithmetic chose, and with it how the robots set off. The rule depends on the geometry only (a rotated case
+gives the rotated plans; -d picks -h, so the robots' labels do not matter), and both robots of a pair compute the
+same d, so they keep the same face. Clockwise, not counter-clockwise: with the right-hand rule of
+``robots.swirl = 30`` the counter-clockwise choice jammed the 8-robot swap in 40 of 40 runs, the clockwise one in
+none (nor does it without swirl).
 """
 
 from __future__ import annotations
@@ -16,7 +21,20 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-TIE = 1e-9       # margins (m) closer than this are equal: the face of lower index is kept
+TIE = 1e-9       # margins (m) closer than this are equal: the face furthest clockwise from d is kept
+
+
+@njit(cache=True)
+def _tied_pick(marg, top, faces, gx, gy):  # pragma: no cover - compiled
+    """Of the faces whose margin is within TIE of the largest, the one furthest clockwise from (gx, gy)."""
+    pick = -1
+    turn = -np.inf
+    for h in range(marg.shape[0]):
+        if marg[h] >= top - TIE:
+            c = gy * faces[h, 0] - gx * faces[h, 1]                               # h x d: > 0 clockwise of d
+            if c > turn:
+                pick, turn = h, c
+    return pick
 
 
 @njit(cache=True)
@@ -39,6 +57,7 @@ def other_rows(own_pos, own_var, zt, centres, var_o, tilde, sign, dist, f, share
     r = faces.shape[0]
     nth = face_G.shape[1]
     n = face_G0.shape[1]
+    marg = np.empty(r)
     row = r0
     for i in range(o):
         s = sign[i]
@@ -50,18 +69,18 @@ def other_rows(own_pos, own_var, zt, centres, var_o, tilde, sign, dist, f, share
             v1 = (own_var[k, 1] + var_o[i, k, 1]) * ff
             v2 = (own_var[k, 2] + var_o[i, k, 2]) * ff
             top = -np.inf
-            pick = 0
             for h in range(r):
                 h0 = faces[h, 0]
                 h1 = faces[h, 1]
                 q = h0 * h0 * v0 + 2.0 * h0 * h1 * v1 + h1 * h1 * v2
                 if q < 0.0:
                     q = 0.0
-                d = h0 * gx + h1 * gy - dist[i] - np.sqrt(q)                     # (8.30), (8.36)
-                if d > top + TIE:                                                 # (8.31), (8.37)
-                    top = d
-                    pick = h
-            slack = share[i] * top
+                marg[h] = h0 * gx + h1 * gy - dist[i] - np.sqrt(q)               # (8.30), (8.36)
+                if marg[h] > top:
+                    top = marg[h]
+            pick = _tied_pick(marg, top, faces, gx, gy)                          # (8.31), (8.37)
+            margin_pick = marg[pick]
+            slack = share[i] * margin_pick
             asked = min(max(slack, 0.0), margin)
             value = s * (faces[pick, 0] * own_pos[k, 0] + faces[pick, 1] * own_pos[k, 1]) - slack + asked
             best[i, k] = pick
@@ -80,22 +99,21 @@ def other_rows(own_pos, own_var, zt, centres, var_o, tilde, sign, dist, f, share
                 row += 1
     for i in range(o):                                                            # (8.44), (8.47) on z~
         s = sign[i]
-        dx = zt[0] - tilde[i, 0]
-        dy = zt[1] - tilde[i, 1]
+        dx = (zt[0] - tilde[i, 0]) * s
+        dy = (zt[1] - tilde[i, 1]) * s
         top = -np.inf
-        pick = 0
         for h in range(r):
-            d = s * (faces[h, 0] * dx + faces[h, 1] * dy) - dist[i] - zbar_f[i, h]
-            if d > top + TIE:
-                top = d
-                pick = h
+            marg[h] = faces[h, 0] * dx + faces[h, 1] * dy - dist[i] - zbar_f[i, h]
+            if marg[h] > top:
+                top = marg[h]
+        pick = _tied_pick(marg, top, faces, dx, dy)
         best_z[i] = pick
         face = pick + flip[i]
         ax = faces_signed[face, 0]
         ay = faces_signed[face, 1]
         az[i, 0] = ax
         az[i, 1] = ay
-        value = ax * zt[0] + ay * zt[1] - share[i] * top + margin
+        value = ax * zt[0] + ay * zt[1] - share[i] * marg[pick] + margin
         bz[i] = value
         for c in range(nv):
             G[row, c] = 0.0

@@ -193,11 +193,12 @@ def exp_fig_8_7(ctx: Context) -> dict:
                       "head-on at twice the speed cut a chord four times deeper; those grazes, where they happen, "
                       "are between samples. The start is symmetric about y = 40 (r3 on the axis, r1 and r2 and the "
                       "obstacles mirrored), so at t = 0 two faces of r3's pairs tie exactly and (8.31) does not say "
-                      "which to take. The agents keep the face of lower index (margins within 1e-9 m count as "
-                      "equal): r3 sets off towards one side, meets r2 closer, and the pair grazes between samples "
-                      "in about one run in eight (up to 0.6 cm deep; the face of higher index moves the same to "
-                      "r1-r3). An earlier version, whose last bit of arithmetic broke the tie, had no graze in 50 "
-                      "runs. At the samples, on the linear model, there is none either way. " + NOTES)
+                      "which to take. The agents keep the tied face clockwise of the pair's difference (margins "
+                      "within 1e-9 m count as equal): r3 sets off towards one side, meets r2 closer, and the pair "
+                      "grazes between samples in about one run in eight (up to 0.6 cm deep). The counter-clockwise "
+                      "face, or the face of lower index, give the same rate (for r1-r3 or r2-r3). An earlier "
+                      "version, whose last bit of arithmetic broke the tie, had no graze in 50 runs. At the "
+                      "samples, on the linear model, there is none either way. " + NOTES)
 
 
 def _fleet_runs(ctx: Context, n: int, runs: int, **robots):
@@ -352,9 +353,11 @@ def exp_fleets(ctx: Context) -> dict:
                       "step falls back, because two plans that start 60 m apart rarely meet before the next "
                       "messages. How often first contacts conflict depends on how the crowd sets off: the circle's "
                       "start is symmetric, two faces of a pair tie exactly at t = 0, and (8.31) does not say which "
-                      "to take. The agents keep the face of lower index (margins within 1e-9 m count as equal); an "
-                      "earlier version, whose last bit of arithmetic broke the tie, gave 0.475 [0.32, 0.64] runs "
-                      "with a collision and 142 shifted-plan steps at 30 m over 40 runs. So choose comm_range above "
+                      "to take. The agents keep the tied face clockwise of the pair's difference (margins within "
+                      "1e-9 m count as equal; the counter-clockwise one jams the 8-robot swap with swirl = 30 in "
+                      "every run); an earlier version, whose last bit of arithmetic broke the tie, gave 0.475 "
+                      "[0.32, 0.64] runs with a collision and 142 shifted-plan steps at 30 m over 40 runs. So "
+                      "choose comm_range above "
                       "the distance two plans can close, at most twice a plan's length; the swaps use all-to-all "
                       "messages; (4) a lost message leaves the "
                       "receiver with "
