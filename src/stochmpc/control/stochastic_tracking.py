@@ -326,6 +326,7 @@ class SDPCAgent(RemoteStep):
         zvar = self._zs.reshape(N + 1, 3)                                   # variances from 0 (III, IV)
         self._own = Plan(z0.copy(), np.tile(z0, (N + 1, 1)), zvar.copy(), d.radius, -1)
         self._heard = {}
+        self._stacked = None
         self._sign_for = None
         self._own_msg = None          # (the plan, its broadcast vector) once a step has planned
         self._near_until = 0          # the first step at which _far_bounds is tried again
@@ -361,6 +362,7 @@ class SDPCAgent(RemoteStep):
 
     def _read(self, inbox) -> None:
         me, last, heard = self.index, self.t - 1, self._heard
+        self._stacked = None                                   # the heard plans change: stacked again when asked
         size = 2 + 5 * (self.design.N + 1) + 1
         for sender, receiver, step, _, values in inbox:
             if receiver != me or sender == me or step != last or len(values) != size:
@@ -385,9 +387,12 @@ class SDPCAgent(RemoteStep):
         raise InputError("inbox", f"robot {self.name!r} got a plan of {len(values)} numbers")
 
     def _heard_plans(self, nb: int) -> np.ndarray:
-        """Every heard neighbour's plan as one (nb, L) array (one plan: a view, no stack)."""
-        heard = self._heard.values()
-        return next(iter(heard))[0][None] if nb == 1 else np.array([v for v, _ in heard])
+        """Every heard neighbour's plan as one (nb, L) array (one plan: a view, no stack); stacked once per step
+        (the far test and the rows both read it)."""
+        if self._stacked is None or len(self._stacked) != nb:
+            heard = self._heard.values()
+            self._stacked = next(iter(heard))[0][None] if nb == 1 else np.array([v for v, _ in heard])
+        return self._stacked
 
     def _window(self, plan: Plan) -> tuple[np.ndarray, np.ndarray]:
         """A plan's positions and variances for t..t+N-1, shifted by its age (the last entry held)."""
