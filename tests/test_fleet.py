@@ -453,6 +453,8 @@ def test_deciding_without_the_rows_of_far_robots_changes_no_decision(monkeypatch
 def _reference_other_rows(agent, others, best, lz):
     """(8.30)-(8.32), (8.36)-(8.38) and (8.42)-(8.47) written out in numpy, as the thesis states them, for the
     faces ``best`` (o, N) and ``lz`` (o,): the oracle of the compiled kernel. Also the margins of every face."""
+    from stochmpc.control.stochastic_tracking import ROW_MARGIN as m
+
     d = agent.design
     N, H = d.N, d.faces
     own_pos, own_var, zt, o, centres, var_o, tilde, sign, dist, f, share, zbar_f, flip = others
@@ -463,18 +465,18 @@ def _reference_other_rows(agent, others, best, lz):
     top = np.take_along_axis(delta, best[..., None], 2)[..., 0]
     slack = share[:, None] * top
     a = sign[:, None, None] * H[best]                                                         # (o, N, 2)
-    bvals = (a * own_pos[None]).sum(axis=2) - slack + np.clip(slack, 0, 2e-6)
+    bvals = (a * own_pos[None]).sum(axis=2) - slack + np.clip(slack, 0, m)
     cells = (best + flip[:, None]) * (N + 1) + np.arange(N)
     G = agent._face_G_signed[cells[:, 1:].ravel()]
     G0 = agent._face_G0_signed[cells[:, 1:].ravel()]
     b = -bvals[:, 1:].ravel()
     dz = sign[:, None] * ((zt - tilde) @ H.T) - dist[:, None] - zbar_f
     az = agent._faces_signed[lz + flip]
-    bz = az @ zt - share * dz[np.arange(o), lz] + 2e-6
+    bz = az @ zt - share * dz[np.arange(o), lz] + m
     Gz = np.zeros((o, G.shape[1]))
     Gz[:, agent._nv:] = agent._faces_signed_w_neg[lz + flip]
     rows = (np.vstack([G, Gz]), np.concatenate([b, -bz]), np.vstack([G0, np.zeros((o, G0.shape[1]))]),
-            -agent._face_G0_signed[cells[:, 0]], bvals[:, 0] - 2e-6)
+            -agent._face_G0_signed[cells[:, 0]], bvals[:, 0] - m)
     return rows, delta, dz
 
 
@@ -482,9 +484,6 @@ def test_compiled_rows_of_the_others_are_the_thesis_rows():
     """The compiled kernel picks a face of largest margin (8.31)/(8.37) (on the circle's symmetric start two faces
     tie: either is the thesis' face) and gives the rows the formulas give for it, on the 8-robot swap with a plan
     lost now and then (plans of different ages, both orientations) and an obstacle in the middle."""
-    from stochmpc.control.stochastic_tracking import ROW_MARGIN
-
-    assert ROW_MARGIN == 2e-6
     t = builtin_table("fleet-swap-8")
     t["robots"]["obstacles"] = [{"centre": [0.0, 0.0], "radius": 3.0}]
     _, sc = scenario_for(case_from_dict(t, "fleet-swap-8"), "dpsmpc-tracking", steps=60)

@@ -112,7 +112,7 @@ class SDPCAgent(RemoteStep):
     method = "dpsmpc-tracking"
     measures = "state"
     KEEPS_AVOIDANCE_ROWS = False      # the optimised variant reads them in position space
-    SCREENS_FAR_OTHERS = True         # decide without the rows of others too far to bind (see _far_bounds)
+    SCREENS_FAR_OTHERS = True         # decide without the rows of others too far to bind (see _split_far)
 
     def __init__(self, design: SDPCAgentDesign, start, setpoints, memory: int | None = None,
                  stale_share: float = 0.0, swirl: float = 0.0, swirl_radius: float = 10.0):
@@ -227,7 +227,6 @@ class SDPCAgent(RemoteStep):
         # the mean positions along the horizon as maps of (theta, x_bar_t), k = 0..N
         self._pos_G = np.array([np.hstack([d.C @ pred.Gx[k], np.zeros((p, p))]) for k in range(N + 1)])
         self._pos_G0 = np.array([d.C @ pred.Ox[k] for k in range(N + 1)])
-        self._F = F
         # the rows that do not depend on the neighbours, stacked once: inputs, states (with their variance
         # tightening, first), then the terminal rows (8.18)/(8.40)
         fixed_G, fixed_G0, fixed_b = [self._in_G], [self._in_G0], [self._in_b]
@@ -252,7 +251,7 @@ class SDPCAgent(RemoteStep):
         # the same on z~, whitened (a robot in the plane only: no faces otherwise)
         self._faces_signed_w_neg = -self._faces_signed @ self._Ri[nv:, nv:] if p == 2 else np.zeros((0, p))
         self._zbar_pair = np.sqrt(np.maximum(2 * self._Zbar_packed @ self._face_q, 0))      # identical robots
-        # the largest steady-state spread over the faces, times f (the z~ rows' term in _far_bounds)
+        # the largest steady-state spread over the faces, times f (the z~ rows' term in the far test)
         self._zbar_max_pair = float((self._zbar_pair * d.f_pair).max()) if self._zbar_pair.size else 0.0
         self._zbar_max_obstacle = float((self._zbar_faces * d.f_obstacle).max()) if self._zbar_faces.size else 0.0
         iu = _tri_index(n)
@@ -290,12 +289,6 @@ class SDPCAgent(RemoteStep):
             self._msg_c[-1] = d.radius
         self._sense = {}
         self._lower = {}
-        no = len(d.obstacle_radii)
-        self._obs_sign = np.ones(no)
-        self._obs_dist = d.radius + d.obstacle_radii
-        self._obs_f = np.full(no, d.f_obstacle)
-        self._obs_share = np.ones(no)
-        self._obs_zbar = np.tile(self._zbar_faces, (no, 1))
         # the problem with the equality (8.39) only, in closed form: theta = -Hi f + Hi E' S (e + E Hi f);
         # it is the optimum whenever it satisfies the inequality rows, and a lower bound otherwise
         Hi = np.linalg.inv(self._H)
@@ -329,7 +322,7 @@ class SDPCAgent(RemoteStep):
         self._stacked = None
         self._sign_for = None
         self._own_msg = None          # (the plan, its broadcast vector) once a step has planned
-        self._near_until = 0          # the first step at which _far_bounds is tried again
+        self._near_until = 0          # the first step at which the far test is tried again
         self._cap = -1
         self._allocate(len(d.obstacle_radii) + 1)
         self.counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0}
@@ -423,10 +416,9 @@ class SDPCAgent(RemoteStep):
         if self.SCREENS_FAR_OTHERS and self.t >= self._near_until and (self._heard or self._o_count):
             split = self._split_far()
             if split is not None and split[4].any():    # decided without the far others' rows, or undecided
-                own_pos, zt, move, move_z, far = split
-                bounds = (own_pos, zt, np.square(move[far].min(axis=0)), float(move_z[far].min()) ** 2)
+                far = split[4]
                 rows = self._fixed_rows() if far.all() else self._rows_from(self._others(), ~far)
-                best = self._best(rows, candidates, goal, at_goal, bounds)
+                best = self._best(rows, candidates, goal, at_goal, self._far_bounds(split))
             if best is _UNDECIDED:                 # in a crowd: every row for the next few steps too
                 self._near_until = self.t + FAR_PAUSE
         if best is _UNDECIDED:
@@ -457,9 +449,9 @@ class SDPCAgent(RemoteStep):
     def _best(self, rows, candidates, goal, at_goal, far=None):
         """The cheapest admissible initialisation of (8.48) on ``rows``: (name, cost, theta, x_bar_t, X_t) or None.
 
-        With ``far`` (see :meth:`_far_bounds`) ``rows`` are the fixed rows alone; a candidate is then decided only
-        when its equality-constrained optimum satisfies them and stays within every other's bound, and
-        ``_UNDECIDED`` is returned as soon as one is not (the caller then builds every row): the decision is
+        With ``far`` (see :meth:`_far_bounds`) ``rows`` leave the far others out; a candidate is then decided only
+        when its optimum on these rows (the relaxed one, or the QP's) stays within the far others' bounds, and
+        ``_UNDECIDED`` is returned as soon as one does not (the caller then builds every row): the decision is
         the one the full rows give.
         """
         d = self.design
@@ -535,14 +527,11 @@ class SDPCAgent(RemoteStep):
         far = (move.min(axis=1) >= FAR_MOVE) & (move_z >= FAR_MOVE)
         return own_pos, zt, move, move_z, far
 
-    def _far_bounds(self):
-        """Bounds within which a plan satisfies every other's rows (own positions, z~, squared moves per k, squared
-        move of z~), or None when some other is near (or a plan heard is older than the last step)."""
-        split = self._split_far()
-        if split is None or not split[4].all():
-            return None
-        own_pos, zt, move, move_z, _ = split
-        return own_pos, zt, np.square(move.min(axis=0, initial=np.inf)), float(move_z.min(initial=np.inf)) ** 2
+    def _far_bounds(self, split):
+        """The bounds of the far others of ``split`` (see :meth:`_split_far`) within which a plan satisfies all their
+        rows: (own positions k = 0..N-1, z~, squared moves per k, squared move of z~)."""
+        own_pos, zt, move, move_z, far = split
+        return own_pos, zt, np.square(move[far].min(axis=0)), float(move_z[far].min()) ** 2
 
     def _within(self, far, theta, pos) -> bool:
         """True when the plan (theta; its mean positions ``pos``, k = 0..N-1 stacked) moves less than the bounds of
