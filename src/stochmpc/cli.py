@@ -204,24 +204,60 @@ def _write(path, text) -> None:
         raise InputError("--json", f"cannot write {path} ({err.strerror})") from None
 
 
+def _rate(v) -> str:
+    """A rate with enough digits to tell a small bound from zero."""
+    if v is None or v != v:
+        return "-"
+    return f"{v:.4f}" if v == 0 or v >= 1e-3 else f"{v:.1e}"
+
+
+def _interval(ci) -> str:
+    return f"[{_rate(ci[0])}, {_rate(ci[1])}]" if ci else "-"
+
+
 def format_table(docs: list[dict]) -> str:
-    """The summary table printed by ``run`` and ``compare``."""
-    head = (f"{'method':14s} {'constraint':28s} {'p':>6s} {'violation':>9s} {'95% CI':>17s} "
-            f"{'infeas':>6s} {'fallbk':>6s} {'reset/predict':>13s} {'step ms (med/p95)':>18s} {'cost':>10s}")
+    """The summary table printed by ``run`` and ``compare`` (fits 100 columns).
+
+    Per constraint: the pooled rate with its run-clustered interval, and the worst counted step with its interval
+    over runs (what a per-step chance constraint bounds). A worst step above p is marked ``*``; ``holds`` is "no"
+    when even the step's simultaneous lower bound lies above p.
+    """
+    head = (f"{'method':11s} {'constraint':22s} {'p':>5s} {'pooled':>6s} {'95% CI (runs)':>16s} "
+            f"{'worst':>7s} {'t':>3s} {'95% CI':>16s} {'holds':>5s}")
     lines = [f"case {docs[0]['case']}: {docs[0]['runs']} runs x {docs[0]['steps']} steps, seed {docs[0]['seed']}",
              head, "-" * len(head)]
+    flagged = False
     for d in docs:
-        sc = d["strategy_counts"] or {}
-        strat = f"{sc.get('reset', '-')}/{sc.get('predict', '-')}"
-        st = d["step_time_ms"]
-        times = f"{st['median']:.3f}/{st['p95']:.3f}" if st else "-"
         for i, c in enumerate(d["constraints"]):
-            ci = f"[{c['violation_ci95'][0]:.3f}, {c['violation_ci95'][1]:.3f}]"
-            tail = (f" {d['infeasible_steps']:6d} {d['fallback_steps']:6d} {strat:>13s} {times:>18s} "
-                    f"{d['cost_mean']:10.4g}") if i == 0 else ""
-            lines.append(f"{d['method'] if i == 0 else '':14s} {c['name'][:28]:28s} {c['p']:6.3g} "
-                         f"{c['violation_rate']:9.4f} {ci:>17s}{tail}")
+            w = c.get("worst_step")
+            above = w is not None and w["rate"] > c["p"]
+            flagged |= above
+            worst = f"{_rate(w['rate'])}{'*' if above else ' '}" if w else "-"
+            holds = {True: "yes", False: "NO", None: "-"}[c.get("holds")]
+            lines.append(f"{d['method'][:11] if i == 0 else '':11s} {c['name'][:22]:22s} {c['p']:5.3g} "
+                         f"{_rate(c['violation_rate']):>6s} {_interval(c['violation_ci95']):>16s} {worst:>7s} "
+                         f"{w['step'] if w else '-':>3} {_interval(w['ci95'] if w else None):>16s} {holds:>5s}")
+        lines.append("  " + _run_summary(d))
+    if flagged:
+        lines.append("* worst step above p (each step's rate over runs is what the chance constraint bounds); "
+                     "holds: no step's\n  simultaneous 95 % lower bound (Bonferroni over the counted steps) "
+                     "above p")
     return "\n".join(lines)
+
+
+def _run_summary(d: dict) -> str:
+    """The method's line under its constraints: infeasible and fallback steps, strategies, step time, cost."""
+    parts = [f"infeasible {d['infeasible_steps']}", f"fallback {d['fallback_steps']}"]
+    sc = d.get("strategy_counts")
+    if sc:
+        parts.append(f"reset/predict {sc['reset']}/{sc['predict']}")
+    if d.get("saturated_steps") is not None:
+        parts.append(f"saturated {'/'.join(str(k) for k in d['saturated_steps'])}")
+    st = d.get("step_time_ms")
+    if st:
+        parts.append(f"step {st['median']:.3f}/{st['p95']:.3f} ms (med/p95)")
+    parts.append(f"cost {d['cost_mean']:.4g}")
+    return ", ".join(parts)
 
 
 def format_reference(rows: list[dict]) -> str:

@@ -7,7 +7,9 @@ import time
 from pathlib import Path
 
 from .._checks import InputError
+from ..cases.runner import collecting_documents
 from . import building, chapter2, chapter3, chapter4, chapter5, chapter6, chapter7, chapter8, closed_loop, performance
+from .audit import exceedances
 from .base import Context
 from .report import write_results
 
@@ -26,7 +28,11 @@ def reproduce(ids=None, *, quick: bool = False, out="out", workers=None, executo
     out.mkdir(parents=True, exist_ok=True)
     ctx = Context(out, quick, workers, executor, progress)
     started = time.perf_counter()
-    results = {"experiments": [EXPERIMENTS[i](ctx) for i in ids]}
+    results = {"experiments": [], "exceedances": []}
+    for i in ids:
+        with collecting_documents() as documents:
+            results["experiments"].append(EXPERIMENTS[i](ctx))
+        results["exceedances"] += exceedances(i, documents)
     header = (f"{'Quick' if quick else 'Full'} reproduction of {len(ids)} experiment(s) in "
               f"{time.perf_counter() - started:.0f} s on {platform.machine()} / Python {platform.python_version()}. "
               "'thesis' is the value printed in the thesis (— where it gives a figure only).")

@@ -21,8 +21,27 @@ def _keys(r: dict) -> str:
     return ", ".join(f"{k}={_fmt(v)}" for k, v in r.items() if k not in skip)
 
 
+EXCEEDANCE_INTRO = ("Every constraint row of every campaign above whose worst step's violation frequency over runs "
+                    "lies above its p (a chance constraint bounds each step). 'holds' is false when even the step's "
+                    "simultaneous 95 % lower bound (Bonferroni over the counted steps) lies above p.")
+
+
+def _exceedance_cells(x: dict) -> list[str]:
+    return [x["experiment"], x["case"], x["method"], x["constraint"], _fmt(x["p"]), str(x["step"]),
+            f"{x['rate']:.3f} [{x['ci95'][0]:.3f}, {x['ci95'][1]:.3f}]", str(x["runs"]), _fmt(x["holds"]), x["cause"]]
+
+
+EXCEEDANCE_HEAD = ["experiment", "case", "method", "constraint", "p", "step", "rate [95% CI]", "runs", "holds",
+                   "cause"]
+
+
 def write_markdown(results: dict, path: Path, header: str) -> None:
     out = [f"# stochmpc reproduction report\n\n{header}\n"]
+    if results.get("exceedances"):
+        out.append(f"## Steps above p\n\n{EXCEEDANCE_INTRO}\n")
+        out.append("| " + " | ".join(EXCEEDANCE_HEAD) + " |\n|" + "---|" * len(EXCEEDANCE_HEAD))
+        out += ["| " + " | ".join(_exceedance_cells(x)) + " |" for x in results["exceedances"]]
+        out.append("")
     for e in results["experiments"]:
         out.append(f"## {e['id']}: {e['title']}\n")
         out.append("| quantity | method | keys | ours | 95% CI | thesis | unit |\n|---|---|---|---|---|---|---|")
@@ -43,6 +62,12 @@ def write_html(results: dict, path: Path, header: str) -> None:
              "body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-collapse:collapse}"
              "td,th{border:1px solid #ccc;padding:3px 6px;font-size:13px}img{max-width:100%}</style></head><body>",
              f"<h1>stochmpc reproduction report</h1><p>{html.escape(header)}</p>"]
+    if results.get("exceedances"):
+        parts.append(f"<h2>Steps above p</h2><p>{html.escape(EXCEEDANCE_INTRO)}</p><table><tr>"
+                     + "".join(f"<th>{h}</th>" for h in EXCEEDANCE_HEAD) + "</tr>")
+        for x in results["exceedances"]:
+            parts.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in _exceedance_cells(x)) + "</tr>")
+        parts.append("</table>")
     for e in results["experiments"]:
         parts.append(f"<h2>{html.escape(e['id'])}: {html.escape(e['title'])}</h2><table><tr><th>quantity</th>"
                      "<th>method</th><th>keys</th><th>ours</th><th>95% CI</th><th>thesis</th><th>unit</th></tr>")

@@ -37,9 +37,17 @@ class Scenario:
     constraints_from: int = 0
     measurement_noise: NoiseModel | None = None
     preview: Preview | None = None     # known offsets (forecasts) and time-varying bounds
+    # hard actuator limits (lower, upper), each (m,) with +-inf where none: the plant receives the input
+    # clipped to them, whatever the controller asked for (an actuator cannot exceed its range)
+    input_limits: tuple[np.ndarray, np.ndarray] | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "system", as_linear_system(self.system, "system"))
+        if self.input_limits is not None:
+            lo, hi = (np.broadcast_to(np.asarray(v, dtype=float), (self.system.m,)).copy() for v in self.input_limits)
+            if np.any(lo > hi):
+                raise ValueError("input_limits: a lower limit lies above its upper limit")
+            object.__setattr__(self, "input_limits", (lo, hi))
 
     def run(self, seed: np.random.SeedSequence, keep_trajectory: bool = False) -> RunRecord:
         """One closed loop (what a Monte Carlo batch calls; a network scenario has its own)."""
@@ -64,6 +72,12 @@ class RunRecord:
     message_floats: int = 0                      # networks: numbers they carried
     excess: np.ndarray | None = None             # (n_constraints,): sum over counted steps of max(0, a'v - b_t)
     violated: np.ndarray | None = None           # (n_constraints,): counted steps with the row violated
+    saturated: np.ndarray | None = None          # (m,): steps at which the plant got the input clipped to its limits
+    strategy_steps: np.ndarray | None = None     # (steps,) int8: STRATEGY_CODES of the initialisation used at t
+
+
+# per-step initialisation of the p-SMPC family: S1 (restart from the measurement) and S2 (the previous plan)
+STRATEGY_CODES = {"reset": 1, "predict": 2}
 
 
 def noise_sequence(noise: NoiseModel, seed: np.random.SeedSequence, steps: int) -> np.ndarray:
@@ -119,14 +133,22 @@ def simulate(scenario: Scenario, seed: np.random.SeedSequence, keep_trajectory: 
     times = np.zeros(sc.steps)
     counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0, "softened": 0}
     clock = time.perf_counter
+    limits = sc.input_limits
+    saturated = np.zeros(m, dtype=np.int64) if limits is not None else None
+    strategy_steps = np.zeros(sc.steps, dtype=np.int8)
     for t in range(sc.steps):
         measurement = sc.system.C @ x[t] + v[t] if output_feedback else x[t]   # (5.1)
         t0 = clock()
         u[t] = ctrl.step(measurement)
         times[t] = clock() - t0
+        if limits is not None:
+            applied = np.clip(u[t], limits[0], limits[1])
+            saturated += applied != u[t]
+            u[t] = applied          # costs, energy and the input rows all see what the plant received
         info = ctrl.info
         if info.strategy in counts:
             counts[info.strategy] += 1
+            strategy_steps[t] = STRATEGY_CODES.get(info.strategy, 0)
         counts["fallback"] += bool(info.fallback)
         counts["infeasible"] += bool(info.infeasible)
         counts["softened"] += bool(getattr(info, "softened", False))
@@ -147,4 +169,5 @@ def simulate(scenario: Scenario, seed: np.random.SeedSequence, keep_trajectory: 
     half = sc.steps // 2
     mss = float(np.mean(np.sum(x[half:sc.steps] ** 2, axis=1))) if sc.steps else float("nan")
     return RunRecord(viol, counts, times, cost, float(np.abs(u).sum()), mss,
-                     x if keep_trajectory else None, u if keep_trajectory else None, excess=excess, violated=violated)
+                     x if keep_trajectory else None, u if keep_trajectory else None, excess=excess, violated=violated,
+                     saturated=saturated, strategy_steps=strategy_steps if strategy_steps.any() else None)

@@ -29,7 +29,7 @@ import numpy as np
 
 from .._checks import as_int
 from .closed_loop import RunRecord, Scenario
-from .stats import clopper_pearson
+from .stats import POOLED_CI_METHOD, clopper_pearson, clustered_interval, step_statistics
 
 TARGET_BATCH_S = 0.25           # local worker processes
 TARGET_BATCH_S_CLUSTER = 1.0    # Dask and other executors
@@ -60,12 +60,51 @@ class BatchSummary:
     extras: list = field(default_factory=list)  # [(run index, small dict)]: per-run findings (collisions, goals)
     excess: np.ndarray | None = None            # (runs in batch, n_constraints): how far violations went
     violated: np.ndarray | None = None          # (runs in batch, n_constraints): violated counted steps
+    saturated: np.ndarray | None = None         # (m,) int: steps at which the plant got a clipped input
+    by_strategy: np.ndarray | None = None       # (2, 2, n_constraints, steps) int: see strategy_tallies
 
 
-def _summarise(indices, records: list[RunRecord], keep: list[bool], joint_rows: np.ndarray) -> BatchSummary:
+def strategy_tallies(V: np.ndarray, S: np.ndarray, kinds: list[str]) -> np.ndarray:
+    """Runs, and violating runs, at every row and step split by the initialisation that decided the value.
+
+    An input row at t is decided by the strategy chosen at t, a state or output row at t by the one chosen at
+    t - 1 (x_t is the result of u_{t-1}). Returns T[s, 0] = runs whose deciding step used strategy s (0: S1 reset,
+    1: S2 predict) and T[s, 1] = those of them violating the row, each (n_constraints, steps).
+    """
+    R, n_c, steps = V.shape
+    deciding = np.zeros((R, n_c, steps), dtype=np.int8)
+    for i, kind in enumerate(kinds):
+        if kind == "input":
+            deciding[:, i, :] = S
+        else:
+            deciding[:, i, 1:] = S[:, :-1]
+    out = np.zeros((2, 2, n_c, steps), dtype=np.int64)
+    for s, code in enumerate((1, 2)):
+        chosen = deciding == code
+        out[s, 0] = chosen.sum(axis=0)
+        out[s, 1] = (chosen & V).sum(axis=0)
+    return out
+
+
+def counted_from(scenario) -> np.ndarray:
+    """First counted step of every constraint: 0 for input rows, ``constraints_from`` for the others."""
+    first = getattr(scenario, "constraints_from", 0)
+    return np.array([0 if c.kind == "input" else first for c in scenario.constraints], dtype=int)
+
+
+def _summarise(indices, records: list[RunRecord], keep: list[bool], joint_rows: np.ndarray,
+               first: np.ndarray | None = None, kinds: list[str] | None = None) -> BatchSummary:
     for i, r in zip(indices, records):
         r.run_index = int(i)
     V = np.array([r.violations for r in records])
+    first = np.zeros(V.shape[1], dtype=int) if first is None else first
+    counted = np.arange(V.shape[2])[None, :] >= first[:, None]
+    # each run's violated counted steps, per row: what the run-clustered pooled interval is built from
+    per_run = (V & counted[None]).sum(axis=2).astype(np.int64)
+    saturated = [r.saturated for r in records if getattr(r, "saturated", None) is not None]
+    strategies = [getattr(r, "strategy_steps", None) for r in records]
+    by_strategy = (strategy_tallies(V, np.array(strategies), kinds) if kinds is not None and strategies
+                   and all(x is not None for x in strategies) else None)
     times = np.concatenate([r.step_times for r in records])
     agent_times = [r.agent_step_times for r in records if r.agent_step_times is not None]
     agent_times = np.concatenate(agent_times) if agent_times else None
@@ -87,7 +126,9 @@ def _summarise(indices, records: list[RunRecord], keep: list[bool], joint_rows: 
         messages=int(sum(r.messages for r in records)), message_floats=int(sum(r.message_floats for r in records)),
         extras=[(int(i), _small(r.extras)) for i, r in zip(indices, records) if getattr(r, "extras", None) is not None],
         excess=(np.array([r.excess for r in records]) if all(r.excess is not None for r in records) else None),
-        violated=(np.array([r.violated for r in records]) if all(r.violated is not None for r in records) else None))
+        violated=per_run,
+        saturated=np.sum(saturated, axis=0).astype(np.int64) if saturated else None,
+        by_strategy=by_strategy)
 
 
 def _small(extras: dict) -> dict:
@@ -106,7 +147,8 @@ def run_batch(scenario: Scenario, seed: int, start: int, stop: int, keep_first: 
     keep = [k < keep_first for k in indices]
     records = [scenario.run(run_seed(seed, k), kk) for k, kk in zip(indices, keep)]
     joint = np.array([i for i, c in enumerate(scenario.constraints) if c.kind != "input"], dtype=int)
-    return _summarise(list(indices), records, keep, joint)
+    return _summarise(list(indices), records, keep, joint, counted_from(scenario),
+                      [c.kind for c in scenario.constraints])
 
 
 @dataclass
@@ -133,6 +175,8 @@ class MonteCarloResult:
     extras: list = field(default_factory=list)    # per run (by index): the scenario's findings, if any
     excess: np.ndarray | None = None              # (runs, n_constraints): sum of max(0, a'v - b_t) per run
     violated: np.ndarray | None = None            # (runs, n_constraints): violated counted steps per run
+    saturated: np.ndarray | None = None           # (m,): steps at which the plant received a clipped input
+    by_strategy: np.ndarray | None = None         # (2, 2, n_constraints, steps): see strategy_tallies
 
     @classmethod
     def empty(cls, scenario: Scenario, seed: int, runs: int) -> MonteCarloResult:
@@ -172,6 +216,10 @@ class MonteCarloResult:
             if self.violated is None:
                 self.violated = np.zeros((self.runs, b.violated.shape[1]), dtype=np.int64)
             self.violated[b.indices] = b.violated
+        if b.by_strategy is not None:
+            self.by_strategy = b.by_strategy.copy() if self.by_strategy is None else self.by_strategy + b.by_strategy
+        if b.saturated is not None:
+            self.saturated = b.saturated.copy() if self.saturated is None else self.saturated + b.saturated
         if b.extras:
             if len(self.extras) < self.runs:
                 self.extras.extend([None] * (self.runs - len(self.extras)))
@@ -179,19 +227,42 @@ class MonteCarloResult:
                 self.extras[i] = e
 
     def constraint_rows(self) -> list[dict]:
+        """Contract sections 3 and 7: per row the pooled rate (run-clustered interval) and the per-step statistics."""
         sc = self.scenario
         rows = []
+        first_of = counted_from(sc)
         for i, c in enumerate(sc.constraints):
-            first = sc.constraints_from if c.kind != "input" else 0
-            k, n = int(self.violation_counts[i, first:].sum()), self.runs * max(sc.steps - first, 0)
+            first = int(first_of[i])
+            T = max(sc.steps - first, 0)
+            k, n = int(self.violation_counts[i, first:].sum()), self.runs * T
             rate = k / n if n else float("nan")
-            lo, hi = clopper_pearson(k, n)
+            per_run = self.violated[:, i] if self.violated is not None else None
+            lo, hi = (clustered_interval(k, int(np.sum(per_run.astype(np.int64) ** 2)), self.runs, T)
+                      if per_run is not None else clopper_pearson(k, n))
             rows.append({"name": c.name, "kind": c.kind, "p": c.p, "violation_rate": rate,
-                         "violation_ci95": [lo, hi], "violations": k, "counted": n,
+                         "violation_ci95": [lo, hi],
+                         "violation_ci95_method": POOLED_CI_METHOD if per_run is not None else
+                         "Clopper-Pearson on (run, step) pairs as independent draws",
+                         "violation_ci95_naive": list(clopper_pearson(k, n)),
+                         "violations": k, "counted": n,
                          "violation_rate_by_step": (self.violation_counts[i] / self.runs).tolist(),
+                         **self._step_statistics(i, c.p, first),
                          "violation_magnitude_mean": (float(self.excess[:, i].mean()) if self.excess is not None
                                                       else None)})
         return rows
+
+    def _step_statistics(self, i: int, p: float, first: int) -> dict:
+        """step_statistics of row i, the worst step split by the initialisation that decided it (p-SMPC family)."""
+        out = step_statistics(self.violation_counts[i], self.runs, p, first)
+        worst = out["worst_step"]
+        if worst is not None and self.by_strategy is not None:
+            t = worst["step"]
+            worst["by_strategy"] = {}
+            for s, label in enumerate(("reset", "predict")):
+                n, k = int(self.by_strategy[s, 0, i, t]), int(self.by_strategy[s, 1, i, t])
+                worst["by_strategy"][label] = {"runs": n, "rate": k / n if n else None,
+                                               "ci95": list(clopper_pearson(k, n)) if n else None}
+        return out
 
     def joint_violation(self) -> tuple[int, int]:
         """(violated, counted) (run, step) pairs with any state/output constraint violated, t >= constraints_from."""
@@ -227,6 +298,7 @@ class MonteCarloResult:
             "cost_mean": float(np.mean(self.cost)),
             "input_abs_sum_mean": float(np.mean(self.input_abs_sum)),
             "mean_square_state": float(np.mean(self.mean_square_state)),
+            "saturated_steps": self.saturated.tolist() if self.saturated is not None else None,
         }
 
 

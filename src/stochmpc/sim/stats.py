@@ -1,15 +1,116 @@
-"""Statistics of Monte Carlo campaigns."""
+"""Statistics of Monte Carlo campaigns, with runs as the independent unit.
+
+A chance constraint P{a'v_t <= b} >= 1 - p bounds each step's violation probability. The number that
+checks it is, at every step t, the fraction of independent runs violating the row at t: a binomial count
+over runs, with an exact (Clopper-Pearson) interval. Steps of one run are correlated (a run that sits near
+its bound violates it at many steps), so pooling (run, step) pairs as if they were independent draws gives
+an interval that is too narrow; the pooled rate here gets an interval clustered by run.
+"""
 
 from __future__ import annotations
 
+import numpy as np
 from scipy import stats
 
+CONFIDENCE = 0.95
 
-def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
-    """Exact (Clopper-Pearson) interval for a binomial proportion k / n."""
-    if n == 0:
+POOLED_CI_METHOD = ("Korn-Graubard: Clopper-Pearson on the Kish effective sample size, runs as clusters "
+                    "(design effect from the between-run variance of each run's violation fraction, floored at 1; "
+                    "degrees of freedom runs - 1)")
+HOLDS_METHOD = ("no counted step's one-sided Clopper-Pearson lower bound at level 1 - 0.05/T (Bonferroni over "
+                "the T counted steps: 95 % simultaneous) lies above p")
+
+
+def clopper_pearson(k: float, n: float, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Exact (Clopper-Pearson) two-sided interval for a binomial proportion k / n.
+
+    ``k`` and ``n`` may be non-integer (an effective count and sample size, as in the Korn-Graubard interval).
+    """
+    if n <= 0:
         return (0.0, 1.0)
     a = 1 - confidence
-    lo = 0.0 if k == 0 else float(stats.beta.ppf(a / 2, k, n - k + 1))
-    hi = 1.0 if k == n else float(stats.beta.ppf(1 - a / 2, k + 1, n - k))
+    lo = 0.0 if k <= 0 else float(stats.beta.ppf(a / 2, k, n - k + 1))
+    hi = 1.0 if k >= n else float(stats.beta.ppf(1 - a / 2, k + 1, n - k))
     return lo, hi
+
+
+def clopper_pearson_lower(k: int, n: int, alpha: float) -> float:
+    """One-sided Clopper-Pearson lower bound: P{rate >= bound} >= 1 - alpha."""
+    if n <= 0 or k <= 0:
+        return 0.0
+    return float(stats.beta.ppf(alpha, k, n - k + 1))
+
+
+def clustered_interval(total: int, total_sq: int, runs: int, steps_per_run: int,
+                       confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Interval of a pooled violation rate with runs as the independent unit (Korn and Graubard, 1998).
+
+    Parameters
+    ----------
+    total, total_sq : int
+        Sum over runs of k_r and of k_r**2, k_r the counted steps of run r that violate the row
+        (exact integer reductions, so the interval is the same however the runs were batched).
+    runs : int
+        Number of runs R (the clusters).
+    steps_per_run : int
+        Counted steps T of every run.
+
+    Returns
+    -------
+    (lo, hi) : tuple of float
+        Clopper-Pearson on the effective sample size n* = R T / max(1, deff) (times the degrees-of-freedom
+        factor (t_{R T - 1} / t_{R - 1})^2), where deff is the ratio of the between-run variance of the
+        mean to the binomial variance. Flooring deff at 1 keeps the interval at least as wide as the naive
+        one that treats every (run, step) pair as an independent draw.
+    """
+    n = runs * steps_per_run
+    if n == 0:
+        return (0.0, 1.0)
+    rate = total / n
+    if runs > 1 and 0.0 < rate < 1.0:
+        # per-run fractions y_r = k_r / T; their sample variance over runs
+        mean_y = total / n
+        var_y = (total_sq / steps_per_run ** 2 - runs * mean_y ** 2) / (runs - 1)
+        deff = max(1.0, max(var_y, 0.0) / runs / (rate * (1 - rate) / n))
+    else:
+        deff = 1.0            # no violation (or all) observed: the design effect cannot be estimated
+    n_eff = n / deff
+    if runs > 1 and n > 1:
+        q = 1 - (1 - confidence) / 2
+        n_eff *= (stats.t.ppf(q, n - 1) / stats.t.ppf(q, runs - 1)) ** 2
+    return clopper_pearson(rate * n_eff, n_eff, confidence)
+
+
+def step_statistics(counts_by_step: np.ndarray, runs: int, p: float, first: int = 0,
+                    confidence: float = CONFIDENCE) -> dict:
+    """Per-step rates over runs, the worst counted step and whether the per-step bound p holds.
+
+    Parameters
+    ----------
+    counts_by_step : (T,) int array
+        Runs violating the row at step t.
+    runs : int
+        Independent runs behind every count.
+    p : float
+        The allowed violation probability of every step.
+    first : int
+        First counted step (``constraints_from``; 0 for input rows).
+
+    Returns
+    -------
+    dict
+        ``violation_ci95_by_step`` (a Clopper-Pearson interval for every step, counted or not),
+        ``worst_step`` ({step, rate, ci95, lower_simultaneous} of the counted step with the largest rate, the
+        earliest on a tie; None when no step is counted) and ``holds`` (see :data:`HOLDS_METHOD`; None when no step is counted).
+    """
+    counts = np.asarray(counts_by_step, dtype=np.int64)
+    by_step = [list(clopper_pearson(int(k), runs, confidence)) for k in counts]
+    counted = counts[first:]
+    if counted.size == 0 or runs == 0:
+        return {"violation_ci95_by_step": by_step, "worst_step": None, "holds": None}
+    t = first + int(np.argmax(counted))
+    alpha = (1 - confidence) / counted.size
+    # every step has the same number of runs, so the largest count has the largest lower bound: one bound decides
+    lower = clopper_pearson_lower(int(counts[t]), runs, alpha)
+    worst = {"step": t, "rate": int(counts[t]) / runs, "ci95": by_step[t], "lower_simultaneous": lower}
+    return {"violation_ci95_by_step": by_step, "worst_step": worst, "holds": bool(lower <= p)}
