@@ -136,3 +136,32 @@ def test_building_case_runs_every_preview_method_and_names_the_rest(capsys):
     assert main(["run", "building", "--method", "psmpc", "--runs", "1", "--steps", "4"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error: method: psmpc does not take forecasts")
+
+
+def test_tradeoff_front_excludes_dominated_points_and_nominal():
+    """The trade-off's front: non-dominated robust points only; nominal is a point of its own; dominated points
+    (of any method) are flagged; margins are run by run against that front."""
+    from stochmpc.experiments.building import dominance_and_margins, non_dominated_front
+
+    def pt(method, knob, e, kh):
+        return (method, knob, np.array(e, dtype=float), np.array(kh, dtype=float))
+
+    points = {"nominal": pt("nominal", None, [101.0, 103.0], [5.0, 7.0]),
+              "robust w=0.5": pt("robust", 0.5, [100.0, 102.0], [4.0, 6.0]),
+              "robust w=1": pt("robust", 1.0, [104.0, 106.0], [2.0, 2.0]),
+              "robust w=2": pt("robust", 2.0, [106.0, 108.0], [2.5, 2.5]),     # dominated by w=1
+              "psmpc-fixed p=0.1": pt("psmpc-fixed", 0.1, [102.0, 104.0], [3.0, 3.0]),
+              "ifsmpc p=0.1": pt("ifsmpc", 0.1, [105.0, 107.0], [3.0, 3.0])}
+    dominated, front, margins = dominance_and_margins(points)
+    assert front == ["robust w=0.5", "robust w=1"]
+    assert dominated["nominal"] == ["robust w=0.5"]
+    assert dominated["robust w=2"] == ["robust w=1"]
+    assert dominated["ifsmpc p=0.1"] == ["robust w=1", "psmpc-fixed p=0.1"]     # nearest in energy first
+    assert "psmpc-fixed p=0.1" not in dominated and "robust w=1" not in dominated
+    # p-SMPC at 103 kWh (mean): the front runs from (101, 5) to (105, 2), so at 103 it is 3.5: margin -0.5
+    m = margins["psmpc-fixed p=0.1"]
+    assert m["of_means"] == pytest.approx(-0.5)
+    # run by run: run 0 front (100, 4)-(104, 2) at 102 -> 3; run 1 (102, 6)-(106, 2) at 104 -> 4
+    assert m["mean"] == pytest.approx(((3 - 3) + (3 - 4)) / 2) and m["runs"] == 2
+    assert "ifsmpc p=0.1" not in margins            # 106 kWh: outside the front's energy range
+    assert [p[2] for p in non_dominated_front([(1, 2, "a"), (2, 1, "b"), (2, 2, "c"), (1, 2, "d")])] == ["a", "d", "b"]

@@ -396,7 +396,7 @@ def run_bench(json_path=None, quick: bool = False,
                      " us" if "centralised_step_ms_median" in r else ""))
     fleets = None
     if "fleets" in parts:
-        from .experiments.chapter8 import fleet_bench
+        from .experiments.orca import SWIRL, fleet_bench
 
         fleets = fleet_bench(quick=quick)
         for r in fleets:
@@ -404,13 +404,22 @@ def run_bench(json_path=None, quick: bool = False,
                 print(f"dpsmpc-tracking {r['case']:15s}: agent step {1e3 * r['agent_step_ms_median']:6.1f} us (p95 "
                       f"{1e3 * r['agent_step_ms_p95']:6.1f})")
                 continue
+            print(f"{r['robots']}-robot circle swap, {r['runs']} runs on the same draws: collisions along the "
+                  "continuous path (fraction of runs, 95% CI) | every robot at its goal: runs, median time | runs "
+                  "deadlocked | step (every robot, one tau)")
+            for label, x in (("dpsmpc-tracking", r["ours"]), (f"dpsmpc-tracking swirl {SWIRL:g}", r["ours_swirl"])):
+                if x is not None:
+                    print(f"  {label:44s} {_fleet_line(x)} (peak speed {x['peak_speed']:.1f} m/s)")
             o = r["orca"]
-            print(f"dpsmpc-tracking {r['robots']:3d}-robot swap: agent step {1e3 * r['agent_step_ms_median']:6.1f} us, "
-                  f"network step {r['network_step_ms_median']:6.2f} ms ({r['real_time_factor']:.0f}x real time), "
-                  f"runs with a collision {r['runs_with_any_collision']:.2f}, all goals {r['all_goals_reached']:.2f}"
-                  + (f" | ORCA: step {o['step_ms_median']:.2f} ms, runs with a collision "
-                     f"{o['runs_with_any_collision']:.2f}, all at goal after {o['time_all_at_goal_s']} s" if o else
-                     " | ORCA: pip install 'stochmpc[bench]' (pyrvo)"))
+            if o is None:
+                print("  ORCA: pip install 'stochmpc[bench]' (pyrvo)")
+                continue
+            b = o["best"]
+            label = f"ORCA best: +{b['margin_m']:.2g} m, horizon {b['time_horizon_s']:g} s, |v| <= {o['max_speed']:g}"
+            print(f"  {label:44s} {_fleet_line(b)} (library {b['library_step_ms_median']:.3f} ms)")
+            for x in o["sweep"]:
+                label = f"ORCA radius +{x['margin_m']:.2f} m, horizon {x['time_horizon_s']:g} s"
+                print(f"    {label:42s} {_fleet_line(x)}")
         # the general case of §8.1-8.2: linear coupling chance constraints (platoon-4)
         doc_p = run_case(builtin_case("platoon-4"), "dpsmpc-tracking", runs=1 if quick else 4, workers=1).document
         platoon = {"agent_step_ms_median": doc_p["agent_step_time_ms"]["median"],
@@ -427,3 +436,11 @@ def run_bench(json_path=None, quick: bool = False,
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(doc, indent=2))
     return doc
+
+
+def _fleet_line(x: dict) -> str:
+    """One side-by-side row of the fleet comparison (``experiments.orca``)."""
+    lo, hi = x["runs_with_any_collision_ci95"]
+    t = x["time_all_at_goal_s_median"]
+    return (f"{x['runs_with_any_collision']:.2f} [{lo:.2f}, {hi:.2f}] | {x['all_goals_reached']:.2f}, "
+            f"{'-' if t is None else f'{t:.0f} s':>5s} | {x['runs_with_deadlock']:2d} | {x['step_ms_median']:7.2f} ms")

@@ -110,6 +110,10 @@ def exp_building(ctx: Context) -> dict:
                         unit="s", statistic="median"))
         rows.append(row("softened or infeasible steps", (d["softened_steps"] or 0) + d["infeasible_steps"], None,
                         method=method))
+        sat = d.get("saturated_steps")
+        rows.append(row("heater-steps with the input clipped to its hard limit (fraction)",
+                        sum(sat) / (run.result.runs * run.result.scenario.steps * len(sat)) if sat is not None
+                        else None, None, method=method, per_heater=d["building"].get("saturated_step_fraction")))
     cost_rule = _campaign(ctx, "psmpc-fixed", builtin_case("building").with_controller(reset_policy="cost"),
                           key=("building", "psmpc-fixed", "cost"))
     rows.append(row("comfort violation frequency", _comfort_violation(cost_rule), None, method="psmpc-fixed",
@@ -132,7 +136,10 @@ def exp_building(ctx: Context) -> dict:
                       "thesis' weights. Robust, t-SMPC and av-SMPC assume |w| <= 2 C. The thesis reports 0.16 (av-SMPC) "
                       "and 0.10 (p-SMPC) on its OpenBuild model of a Lausanne building; ours is an RC model of our own. "
                       "Energy: the sum over zones and 20-minute steps of |u| (kW) times the step; comfort in K h: how "
-                      "far the zones lie outside their bands, times the step length.")
+                      "far the zones lie outside their bands, times the step length. The heaters' limits 0 <= u <= "
+                      "(10, 3, 10) kW are hard: the simulator clips every method's input to them (energy and comfort "
+                      "see the applied input); 'heater-steps with the input clipped' counts how often a method "
+                      "asked for more, or for cooling.")
 
 
 EXPERIMENTS = {"fig-4.11": exp_fig411, "building": exp_building,
@@ -163,59 +170,233 @@ def _knobs(method: str, quick: bool):
     return [values[1], values[2], values[4]] if quick else list(values)
 
 
+TRADEOFF_FINDINGS = (
+    "\nFindings, measured on 6 paired runs x 4 days (the heaters' hard limits applied; not yet rerun on the full "
+    "12.9 days; intervals: t over the 6 runs of the paired differences):\n"
+    "* Nominal MPC is dominated by robust w = 0.5 in all 6 paired runs: -0.96 kWh [-1.24, -0.68] and -1.40 K h "
+    "[-1.47, -1.33]. Drawn as the front's w = 0 end it lifted the front at low energies: p-SMPC's margin at p = 0.1 "
+    "was -1.80 K h that way; against the non-dominated front (w = 0.5, 1, 1.5, 2) it is -0.40 K h [-0.75, -0.05] "
+    "(below in 5 of 6 runs), and at p = 0.05 -0.44 [-0.71, -0.17] (5 of 6). At p >= 0.2 p-SMPC uses less energy "
+    "than any robust point (509-512 kWh against 513 for w = 0.5), outside the front's range: no margin is claimed "
+    "there, but no point dominates them. No p-SMPC point is dominated; p = 0.05 dominates robust w = 1 (4 of 6 runs "
+    "run-wise; -0.30 kWh [-0.80, 0.19], -0.36 K h [-0.60, -0.12]).\n"
+    "* t-SMPC is dominated at every p by a robust point (w = 2 at p = 0.05, w = 1.5 at 0.1-0.3, w = 1 at 0.4); at "
+    "p = 0.1, 0.2 and 0.4 in all 6 runs (p = 0.1: -2.8 kWh [-3.3, -2.3], -0.058 K h [-0.071, -0.044]). Its margin above "
+    "the front grows with p: +0.24 K h [0.17, 0.31] at p = 0.1 to +1.75 [1.65, 1.84] at 0.4. Its p sets only the first "
+    "predicted step's tightening; later steps keep worst-case margins for |w| <= 2 (4.4).\n"
+    "* av-SMPC is dominated at every p, by robust w = 2 (p <= 0.1), by t-SMPC p = 0.2 (p = 0.2, 0.3) or robust "
+    "w = 1.5 (p = 0.4); inside the front's range it is +0.90 K h [0.64, 1.15] above it at p = 0.2 and +6.0 [5.2, 6.8] "
+    "at p = 0.4.\n"
+    "* ifsmpc is dominated at every p (by t-SMPC p = 0.05 at p = 0.1, 0.2, robust w = 2 at p = 0.05, 0.3, t-SMPC p = 0.3 "
+    "at 0.4); its frequency stays below p at every point (its guarantee), but at p = 0.4 it is +2.7 K h [1.3, 4.0] "
+    "above the front. It is the one method whose asked input leaves the heaters' range by more than round-off "
+    "(2.5 % of heater-steps, up to 0.10 kW, on 2 runs x 3 days with saturate = false; heater 2, 3 kW, most: 4.2 %): "
+    "the indirect feedback corrects a realised error with the fixed gain K alone, and K ignores the limits. The "
+    "'tube-gain check' rows (2 runs x 2 days here): with a stiffer K (gain_R from 0.3 to 0.1 and 0.03, p = 0.2) "
+    "ifsmpc's violations get shallower (mean depth 0.036, 0.028, 0.024 K).\n"
+    "* The 'heater-steps with the input clipped' rows count a step when the asked input leaves the range by more "
+    "than 1e-9 (relative): an optimiser's u = -1e-14 at the 'off' bound is round-off and not counted. p-SMPC, "
+    "t-SMPC, av-SMPC, robust and nominal MPC asked beyond a limit at no step of the check above.")
+TRADEOFF_RUNS = (6, 2)                              # paired runs per point (full, quick): identical draws at every point
+GAIN_CHECK_RUNS, GAIN_CHECK_DAYS = (6, 2), (5.0, 2.0)   # the tube-gain check (full, quick)
+
+
 def _point(ctx: Context, case, method: str, knob):
+    """One point of the sweep: its document and the per-run (energy kWh, K h) on the shared draws."""
     c = case.with_controller(disturbance_bound=knob) if method == "robust" else (
         case if knob is None else case.with_risk("output", knob))
-    run = run_case(c, method, runs=ctx.runs(10, 2), workers=ctx.workers, executor=ctx.executor, progress=ctx.progress)
-    return run.document
+    run = run_case(c, method, runs=ctx.runs(*TRADEOFF_RUNS), workers=ctx.workers, executor=ctx.executor,
+                   progress=ctx.progress)
+    info, res = c.building, run.result
+    energy = res.input_abs_sum * info["step_hours"]
+    kh = res.excess[:, info["comfort_rows"]].sum(axis=1) * info["step_hours"]
+    return run.document, np.asarray(energy, dtype=float), np.asarray(kh, dtype=float)
+
+
+def _label(method: str, knob) -> str:
+    return method if knob is None else f"{method} {'w' if method == 'robust' else 'p'}={knob:g}"
+
+
+def _dominates(a, b) -> bool:
+    """a dominates b in (energy, K h): both lower or equal, one strictly lower (on the means over the paired runs)."""
+    return a[0] <= b[0] and a[1] <= b[1] and (a[0] < b[0] or a[1] < b[1])
+
+
+def _t_interval(v: np.ndarray) -> list[float]:
+    """95 % Student-t interval of the mean over runs (runs are the independent unit); [nan, nan] for one run."""
+    from scipy.stats import t as student
+
+    v = np.asarray(v, dtype=float)
+    if v.size < 2:
+        return [float("nan"), float("nan")]
+    half = float(student.ppf(0.975, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size))
+    return [float(v.mean() - half), float(v.mean() + half)]
+
+
+def non_dominated_front(points: list) -> list:
+    """The points (energy, K h, ...) no other of them dominates, sorted by energy (K h then falls along it)."""
+    keep = [p for p in points if not any(_dominates(q, p) for q in points if q is not p)]
+    return sorted(keep, key=lambda p: (p[0], p[1]))
+
+
+def _front_at(front_e: np.ndarray, front_kh: np.ndarray, e: float) -> float:
+    """Robust MPC's front at energy e: linear between its points, and along its end segment just outside them
+    (a run whose energy falls a little outside the front's range in that run)."""
+    if e <= front_e[0]:
+        i = 0
+    elif e >= front_e[-1]:
+        i = front_e.size - 2
+    else:
+        return float(np.interp(e, front_e, front_kh))
+    slope = (front_kh[i + 1] - front_kh[i]) / (front_e[i + 1] - front_e[i])
+    return float(front_kh[i] + slope * (e - front_e[i]))
+
+
+def dominance_and_margins(points: dict) -> tuple[dict, list, dict]:
+    """From the sweep's points {label: (method, knob, energy per run, K h per run)}: which point dominates which
+    (on the means), robust MPC's non-dominated front, and every stochastic point's margin to it.
+
+    Returns (dominated: {label: [dominating labels, nearest in energy first]}, front: [labels by energy],
+    margins: {label: dict}). A margin is K h above the front at the point's own energy, computed run by run on
+    the paired draws (that run's front through the front's robust points, at that run's energy), so its
+    interval is a t-interval over the runs."""
+    means = {k: (float(v[2].mean()), float(v[3].mean()), k) for k, v in points.items()}
+    dominated = {}
+    for k, a in means.items():
+        by = [q[2] for q in means.values() if q is not a and _dominates(q, a)]
+        if by:
+            dominated[k] = sorted(by, key=lambda j: abs(means[j][0] - a[0]))
+    robust = [means[k] for k, v in points.items() if v[0] == "robust"]
+    front = [f[2] for f in non_dominated_front(robust)]
+    margins = {}
+    if len(front) >= 2:
+        lo_e, hi_e = means[front[0]][0], means[front[-1]][0]
+        fe = np.array([points[k][2] for k in front])          # (front points, runs)
+        fk = np.array([points[k][3] for k in front])
+        for k, (method, _knob, e, kh) in points.items():
+            if method in ("robust", "nominal") or not lo_e <= means[k][0] <= hi_e:
+                continue
+            per_run = np.array([kh[r] - _front_at(fe[:, r], fk[:, r], e[r]) for r in range(e.size)])
+            ref = float(np.interp(means[k][0], [means[f][0] for f in front], [means[f][1] for f in front]))
+            margins[k] = {"mean": float(per_run.mean()), "ci95": _t_interval(per_run),
+                          "range": [float(per_run.min()), float(per_run.max())], "runs": int(per_run.size),
+                          "runs_below": int(np.sum(per_run < 0)), "of_means": means[k][1] - ref}
+    return dominated, front, margins
+
+
+def _tradeoff_axes(ax, points: dict, dominated: dict, front: list) -> None:
+    """The trade-off plot: each method's sweep in its own colour, robust MPC's non-dominated front as a line,
+    nominal MPC as a point of its own, every dominated point hollow."""
+    from matplotlib.lines import Line2D
+
+    methods = list(dict.fromkeys(v[0] for v in points.values()))
+    for i, method in enumerate(methods):
+        colour = f"C{i}"
+        labels = [k for k, v in points.items() if v[0] == method]
+        xy = {k: (float(points[k][2].mean()), float(points[k][3].mean())) for k in labels}
+        marker = "s" if method == "nominal" else ("D" if method == "robust" else "o")
+        if method == "robust":
+            ax.plot([xy[k][0] for k in front], [xy[k][1] for k in front], "-", color=colour, lw=1.6)
+        elif len(labels) > 1:                          # the sweep of p, in order (no front claimed)
+            ax.plot([xy[k][0] for k in labels], [xy[k][1] for k in labels], ":", color=colour, lw=1.0)
+        for k in labels:
+            hollow = k in dominated
+            ax.plot(*xy[k], marker, color=colour, ms=7, mfc="none" if hollow else colour, mew=1.4)
+            knob = points[k][1]
+            if knob is not None:
+                ax.annotate(f"{'w' if method == 'robust' else 'p'}={knob:g}", xy[k], fontsize=7,
+                            textcoords="offset points", xytext=(4, 3), color=colour)
+    handles = [Line2D([], [], color=f"C{i}", marker="s" if m == "nominal" else ("D" if m == "robust" else "o"),
+                      ls="-" if m == "robust" else (":" if m != "nominal" else "none"),
+                      label=("robust MPC; line: its non-dominated front" if m == "robust" else TITLES.get(m, m)))
+               for i, m in enumerate(methods)]
+    handles.append(Line2D([], [], color="k", marker="o", mfc="none", ls="none",
+                          label="hollow: dominated (another point\nhas no more kWh and no more K h)"))
+    ax.set_yscale("symlog", linthresh=1.0)
+    ax.legend(handles=handles, fontsize=7.5, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax.grid(alpha=0.3)
 
 
 def exp_building_tradeoff(ctx: Context) -> dict:
     """Heating energy against comfort violation (kelvin-hours) for every method as its own knob sweeps: p^x for the
-    stochastic methods, the assumed disturbance bound for robust MPC; every method with the same Q, R and gain K."""
+    stochastic methods, the assumed disturbance bound for robust MPC; every method with the same Q, R and gain K,
+    and the heaters' hard limits applied to every method's input by the simulator."""
     days = 3.0 if ctx.quick else TRADEOFF_DAYS
     case = _tradeoff_case(days)
-    rows, fronts = [], {}
+    rows, fronts, points, docs = [], {}, {}, {}
     for method in TRADEOFF_METHODS:
         pts = []
         for knob in _knobs(method, ctx.quick):
-            knob_key = {"w_max": knob} if method == "robust" else ({"p": knob} if knob is not None else {})
             try:
-                d = _point(ctx, case, method, knob)
+                d, e_runs, kh_runs = _point(ctx, case, method, knob)
             except InputError as err:       # a knob value the method has no design or start for: a finding
+                knob_key = {"w_max": knob} if method == "robust" else ({"p": knob} if knob is not None else {})
                 rows.append(row("heating energy per run (kWh)", None, None, method=method,
                                 status=" ".join(str(err).split())[:160], **knob_key))
                 continue
-            b = d["building"]
-            e, kh = b["heating_energy_kwh"], b["comfort_violation_kelvin_hours"]
-            rows.append(row("heating energy per run (kWh)", e["mean"], None, method=method, ci=e["ci95"], unit="kWh",
-                            runs=e["runs"], **knob_key))
-            rows.append(row("comfort violation per run (K h)", kh["mean"], None, method=method, ci=kh["ci95"], unit="K h",
-                            **knob_key))
-            rows.append(row("comfort violation frequency", b["comfort_violation_frequency"], None, method=method,
-                            ci=b["comfort_violation_frequency_per_run"]["ci95"], **knob_key))
-            zone_steps = b["comfort_violation_frequency"] * 3 * d["steps"]
-            rows.append(row("mean depth of a violation (K)", kh["mean"] / (zone_steps * b["step_hours"])
-                            if zone_steps else None, None, method=method, unit="K", **knob_key))
-            rows.append(row("fallback or infeasible steps", d["fallback_steps"] + d["infeasible_steps"], None,
-                            method=method, **knob_key))
-            pts.append((e["mean"], kh["mean"], knob))
+            points[_label(method, knob)] = (method, knob, e_runs, kh_runs)
+            docs[_label(method, knob)] = d
+            pts.append((float(e_runs.mean()), float(kh_runs.mean()), knob))
         fronts[method] = pts
-    # robust MPC's front: its points by energy, with nominal MPC as its w_max = 0 end; a stochastic point above it
-    # (more K h at the same kWh) is dominated by some robust tuning
-    front = sorted(fronts.get("robust", []) + fronts.get("nominal", []))
+    dominated, front, margins = dominance_and_margins(points)
+    for label, (method, knob, e_runs, kh_runs) in points.items():
+        d = docs[label]
+        b = d["building"]
+        e, kh = b["heating_energy_kwh"], b["comfort_violation_kelvin_hours"]
+        key = {"w_max": knob} if method == "robust" else ({"p": knob} if knob is not None else {})
+        key["dominated_by"] = dominated[label][0] if label in dominated else None
+        if method == "robust":
+            key["on_front"] = int(label in front)
+        rows.append(row("heating energy per run (kWh)", e["mean"], None, method=method, ci=e["ci95"], unit="kWh",
+                        runs=e["runs"], **key))
+        rows.append(row("comfort violation per run (K h)", kh["mean"], None, method=method, ci=kh["ci95"], unit="K h",
+                        **key))
+        rows.append(row("comfort violation frequency", b["comfort_violation_frequency"], None, method=method,
+                        ci=b["comfort_violation_frequency_per_run"]["ci95"], **key))
+        zone_steps = b["comfort_violation_frequency"] * 3 * d["steps"]
+        rows.append(row("mean depth of a violation (K)", kh["mean"] / (zone_steps * b["step_hours"])
+                        if zone_steps else None, None, method=method, unit="K", **key))
+        rows.append(row("fallback or infeasible steps", d["fallback_steps"] + d["infeasible_steps"], None,
+                        method=method, **key))
+        sat = d.get("saturated_steps")
+        rows.append(row("heater-steps with the input clipped to its hard limit (fraction)",
+                        sum(sat) / (e["runs"] * d["steps"] * len(sat)) if sat is not None else None, None,
+                        method=method, per_heater=b.get("saturated_step_fraction"), **key))
+        if label in dominated:
+            # the evidence, run by run on the paired draws: dominating minus dominated
+            by = dominated[label][0]
+            de, dk = points[by][2] - e_runs, points[by][3] - kh_runs
+            both = int(np.sum((de <= 0) & (dk <= 0) & ((de < 0) | (dk < 0))))
+            common = {"dominated_by": by, "dominated_by_all": ", ".join(dominated[label]), **{
+                k_: v_ for k_, v_ in key.items() if k_ != "dominated_by"}}
+            rows.append(row("paired difference in energy, dominating - dominated (kWh)", float(de.mean()), None,
+                            method=method, ci=_t_interval(de), unit="kWh", range=[float(de.min()), float(de.max())],
+                            runs=int(de.size), runs_dominated=both, **common))
+            rows.append(row("paired difference in K h, dominating - dominated (K h)", float(dk.mean()), None,
+                            method=method, ci=_t_interval(dk), unit="K h", range=[float(dk.min()), float(dk.max())],
+                            runs=int(dk.size), runs_dominated=both, **common))
+    # margins to robust MPC's non-dominated front (nominal MPC is its own point, not the front's w = 0 end)
+    front_text = ", ".join(front)
+    for label, mg in margins.items():
+        method, knob = points[label][0], points[label][1]
+        rows.append(row("K h above robust MPC's front at the same energy", mg["mean"], None, method=method, p=knob,
+                        ci=mg["ci95"], unit="K h", range=mg["range"], runs=mg["runs"], runs_below=mg["runs_below"],
+                        on_or_below=int(mg["mean"] <= 0), front=front_text, of_means=mg["of_means"],
+                        dominated_by=dominated[label][0] if label in dominated else None))
+    # the old construction, for comparison only: nominal as the front's w = 0 end (nominal is dominated)
+    old = sorted(fronts.get("robust", []) + fronts.get("nominal", []))
     for method in ("psmpc-fixed", "ifsmpc", "tsmpc", "avsmpc"):
         for e_, kh_, knob in fronts.get(method, []):
-            if len(front) >= 2 and front[0][0] <= e_ <= front[-1][0]:
-                ref = float(np.interp(e_, [f[0] for f in front], [f[1] for f in front]))
+            if len(old) >= 2 and old[0][0] <= e_ <= old[-1][0]:
+                ref = float(np.interp(e_, [f[0] for f in old], [f[1] for f in old]))
                 rows.append(row("K h above robust MPC's front at the same energy", kh_ - ref, None, method=method,
-                                p=knob, unit="K h", on_or_below=int(kh_ <= ref)))
+                                p=knob, unit="K h", variant="superseded: front through nominal as its w = 0 end"))
     # the shared tube gain: how deep violations go, and what heating costs, as K stiffens (p = 0.2)
-    gain_days = 2.0 if ctx.quick else 5.0
+    gain_days = GAIN_CHECK_DAYS[1] if ctx.quick else GAIN_CHECK_DAYS[0]
     gain_case = _tradeoff_case(gain_days).with_risk("output", 0.2)
     for g in (0.3, 0.1, 0.03):
         for method in ("ifsmpc", "psmpc-fixed"):
-            d = run_case(gain_case.with_controller(gain_R=g * np.eye(3)), method, runs=ctx.runs(6, 2),
+            d = run_case(gain_case.with_controller(gain_R=g * np.eye(3)), method, runs=ctx.runs(*GAIN_CHECK_RUNS),
                          workers=ctx.workers, executor=ctx.executor, progress=ctx.progress).document
             b = d["building"]
             zone_steps = b["comfort_violation_frequency"] * 3 * d["steps"]
@@ -227,46 +408,36 @@ def exp_building_tradeoff(ctx: Context) -> dict:
             rows.append(row("mean depth of a violation (K)", b["comfort_violation_kelvin_hours"]["mean"] /
                             (zone_steps * b["step_hours"]) if zone_steps else None, None, method=method, unit="K",
                             variant="tube-gain check", **key))
-    fig, ax = plt.subplots(figsize=(8, 5.5))
-    for i, (method, pts) in enumerate(fronts.items()):
-        xs, ys = [p[0] for p in pts], [p[1] for p in pts]
-        ax.plot(xs, ys, "o-" if len(pts) > 1 else "s", color=f"C{i}", label=TITLES.get(method, method))
-        for x_, y_, k in pts:
-            if k is not None:
-                ax.annotate(f"{'w' if method == 'robust' else 'p'}={k:g}", (x_, y_), fontsize=7,
-                            textcoords="offset points", xytext=(4, 3), color=f"C{i}")
+    fig, ax = plt.subplots(figsize=(11.5, 5.8))
+    _tradeoff_axes(ax, points, dominated, front)
     ax.set_xlabel(f"heating energy per run (kWh, {days:g} days)")
     ax.set_ylabel("comfort violation per run (K h)")
-    ax.set_yscale("symlog", linthresh=1.0)
     ax.set_title("Building: energy against comfort, same Q, R and gain for every method")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
     save_figure(fig, ctx.out / "building-tradeoff.png")
     c = case.controller
-    notes = (f"{ctx.runs(10, 2)} runs per point over {days:g} days of the December weather (with the 24 h horizon "
-             "the forecasts reach the end of the 14-day excerpt); identical weather and forecast-error draws for every "
-             f"point. Every method: Q = C'C, R = {float(c.R[0, 0]):g} I, fixed gain K = LQ(A, B, Q, gain_R = "
-             f"{float(c.gain_R[0, 0]) if c.gain_R is not None else float(c.R[0, 0]):g} I); p-SMPC uses reset_policy = "
-             f"{c.reset_policy}. The stochastic methods sweep p^x, robust MPC its assumed |w| <= w_max (t-SMPC and "
-             "av-SMPC keep w_max = 2). Energy is the sum of |u| (kW) over zones and 20-minute steps; K h is the sum "
-             "over zones and steps of how far a zone lies outside its band, times the step length. Robust MPC's front "
-             "runs through its w_max points, with nominal MPC as its w_max = 0 end; the rows 'K h above robust MPC's "
-             "front' compare every stochastic point inside that energy range. Findings (full run, 10 runs x 12.9 "
-             "days):\n"
-             "* p-SMPC lies below the front at every p in range. At p = 0.3 and 0.4 it uses less energy than nominal "
-             "MPC, outside the range. Its measured frequency is within its interval of p at p = 0.2 and 0.3 (the "
-             "Gaussian factor is exact and the rows bind), below p otherwise.\n"
-             "* t-SMPC and av-SMPC are below the front for p <= 0.1 and above it beyond. Their p sets only the "
-             "first predicted step's tightening; every later step keeps worst-case margins for |w| <= 2 (4.4). So "
-             "the heating plan hardly changes with p (their energy moves by about 11 kWh over the sweep, p-SMPC's "
-             "by 20), while the first-step violations grow with it.\n"
-             "* ifsmpc is above the front for p >= 0.1, while its frequency stays below p at every point (its "
-             "guarantee). At a given frequency its violations go deeper than the others' (rows 'mean depth'). The "
-             "cause is the indirect feedback: the nominal is never re-planned from the measured state, so a realised "
-             "error is corrected by the fixed gain K alone. The 'tube-gain check' rows show it: with a stiffer K "
-             "(gain_R from 0.3 to 0.1 and 0.03, p = 0.2), ifsmpc's violations get shallower and its heating drops. "
-             "p-SMPC gains too. The gain_R = 0.3 shared by every method, chosen for the tube methods, is a poor "
-             "gain for the methods that lean on K, and worth sweeping on a user's own building.")
+    summary = "; ".join(f"{k} by {v[0]}" for k, v in dominated.items()) or "none"
+    notes = (f"{ctx.runs(*TRADEOFF_RUNS)} paired runs per point over {days:g} days of the December weather (with the "
+             "24 h horizon the forecasts reach the end of the 14-day excerpt): identical weather and forecast-error "
+             f"draws for every point. Every method: Q = C'C, R = {float(c.R[0, 0]):g} I, fixed gain K = LQ(A, B, Q, "
+             f"gain_R = {float(c.gain_R[0, 0]) if c.gain_R is not None else float(c.R[0, 0]):g} I); p-SMPC uses "
+             f"reset_policy = {c.reset_policy}. The heaters' limits 0 <= u <= (10, 3, 10) kW are hard: the simulator "
+             "clips every method's input to them before the plant step (energy, K h and costs see the applied "
+             "input); the rows 'heater-steps with the input clipped' count how often a method asked for more (or for "
+             "cooling), over heaters, runs and steps (per_heater: each heater's share). The stochastic methods "
+             "sweep p^x, robust MPC its assumed |w| <= w_max (t-SMPC and av-SMPC keep w_max = 2). Energy is the sum "
+             "of the applied u (kW) over zones and 20-minute steps; K h is the sum over zones and steps of how far a "
+             "zone lies outside its band, times the step length.\n"
+             "A point is dominated when another point of the sweep uses no more energy and violates no more K h "
+             "(means over the paired runs), one of them strictly less; the table flags it (key dominated_by: the "
+             "dominating point nearest in energy; dominated_by_all: every one) with the paired differences run by "
+             "run (t-interval over runs, their range, and in how many runs the domination holds run-wise); the "
+             "figure draws it hollow. Robust MPC's front is the line through its non-dominated w_max points only; "
+             "nominal MPC is a point of its own, not the front's w = 0 end. 'K h above robust MPC's front at the "
+             "same energy' is computed run by run (that run's front at that run's energy, so the paired draws cancel "
+             "the weather), with a t-interval over the runs; it is given for every stochastic point inside the "
+             "front's energy range. The 'superseded' rows repeat the old construction (nominal as the w = 0 end) "
+             f"for comparison only.\nDominated in this run: {summary}. Front: {front_text or 'fewer than two points'}."
+             f"{TRADEOFF_FINDINGS if not ctx.quick else ''}")
     return experiment("building-tradeoff", "Building: the energy-comfort trade-off of every method (beyond §4.3)",
                       rows, ["building-tradeoff.png"], notes)
 

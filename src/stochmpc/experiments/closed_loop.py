@@ -74,6 +74,11 @@ def exp_chance_closed_loop(ctx: Context) -> dict:
                         steps_with_ci_above_p=int(sum(lo > 0.1 for lo, _ in cis)),
                         steps_with_ci_below_p=int(sum(hi < 0.1 for _, hi in cis)),
                         steps_in_window=len(seg)))
+        c = run.document["constraints"][0]
+        w = c["worst_step"]
+        rows.append(row("worst step's violation frequency (what the chance constraint bounds)", w["rate"], None,
+                        method=label, ci=w["ci95"], runs=R, p=0.1, step=w["step"], holds=c["holds"],
+                        lower_simultaneous=w["lower_simultaneous"]))
         ax.plot(np.arange(len(counts)), counts / R, label=label, color=f"C{i}")
         ax.fill_between(np.arange(window[0], window[1]), [lo for lo, _ in cis], [hi for _, hi in cis],
                         color=f"C{i}", alpha=0.15)

@@ -143,7 +143,8 @@ def simulate(scenario: Scenario, seed: np.random.SeedSequence, keep_trajectory: 
         times[t] = clock() - t0
         if limits is not None:
             applied = np.clip(u[t], limits[0], limits[1])
-            saturated += applied != u[t]
+            # a solver's -1e-14 at a bound of 0 is round-off, not a request the actuator refused
+            saturated += np.abs(applied - u[t]) > 1e-9 * np.maximum(1.0, np.abs(applied))
             u[t] = applied          # costs, energy and the input rows all see what the plant received
         info = ctrl.info
         if info.strategy in counts:
