@@ -24,8 +24,9 @@ def _cause(row: dict, method: str) -> str:
     if row.get("holds"):
         return (f"within sampling error: the simultaneous lower bound {w['lower_simultaneous']:.3f} is at or "
                 "below p")
-    if method == "dpsmpc-tracking":
-        return "S1/S2 choice of the Chapter 8 agent (the selection effect above; not split per step for fleets)"
+    if method == "dpsmpc-tracking" and not by:
+        return ("a row of two robots, each choosing S1/S2 after seeing its state: the selection effect measured on "
+                "the single-robot rows (not split for pairs)")
     return "not known"
 
 
