@@ -64,20 +64,29 @@ class BatchSummary:
     by_strategy: np.ndarray | None = None       # (2, 2, n_constraints, steps) int: see strategy_tallies
 
 
-def strategy_tallies(V: np.ndarray, S: np.ndarray, kinds: list[str]) -> np.ndarray:
+def strategy_tallies(V: np.ndarray, S: np.ndarray, kinds: list[str], agents: list | None = None) -> np.ndarray:
     """Runs, and violating runs, at every row and step split by the initialisation that decided the value.
 
-    An input row at t is decided by the strategy chosen at t, a state or output row at t by the one chosen at
-    t - 1 (x_t is the result of u_{t-1}). Returns T[s, 0] = runs whose deciding step used strategy s (0: S1 reset,
+    ``S`` is (runs, steps) for one controller, or (runs, steps, M) with one column per agent (fleets), whose rows
+    then belong to ``agents[i]`` (rows of two agents, such as pairs, are not split). A state or output row at t
+    (the state x_t) is decided by the strategy chosen at t - 1, every other row (the input u_t, a fleet's position
+    after step t) by the one chosen at t. Returns T[s, 0] = runs whose deciding step used strategy s (0: S1 reset,
     1: S2 predict) and T[s, 1] = those of them violating the row, each (n_constraints, steps).
     """
     R, n_c, steps = V.shape
     deciding = np.zeros((R, n_c, steps), dtype=np.int8)
     for i, kind in enumerate(kinds):
-        if kind == "input":
-            deciding[:, i, :] = S
+        if S.ndim == 3:
+            a = agents[i] if agents is not None else None
+            if a is None:
+                continue
+            Si = S[:, :, a]
         else:
-            deciding[:, i, 1:] = S[:, :-1]
+            Si = S
+        if kind in ("state", "output"):
+            deciding[:, i, 1:] = Si[:, :-1]
+        else:
+            deciding[:, i, :] = Si
     out = np.zeros((2, 2, n_c, steps), dtype=np.int64)
     for s, code in enumerate((1, 2)):
         chosen = deciding == code
@@ -93,7 +102,8 @@ def counted_from(scenario) -> np.ndarray:
 
 
 def _summarise(indices, records: list[RunRecord], keep: list[bool], joint_rows: np.ndarray,
-               first: np.ndarray | None = None, kinds: list[str] | None = None) -> BatchSummary:
+               first: np.ndarray | None = None, kinds: list[str] | None = None,
+               agents: list | None = None) -> BatchSummary:
     for i, r in zip(indices, records):
         r.run_index = int(i)
     V = np.array([r.violations for r in records])
@@ -103,7 +113,7 @@ def _summarise(indices, records: list[RunRecord], keep: list[bool], joint_rows: 
     per_run = (V & counted[None]).sum(axis=2).astype(np.int64)
     saturated = [r.saturated for r in records if getattr(r, "saturated", None) is not None]
     strategies = [getattr(r, "strategy_steps", None) for r in records]
-    by_strategy = (strategy_tallies(V, np.array(strategies), kinds) if kinds is not None and strategies
+    by_strategy = (strategy_tallies(V, np.array(strategies), kinds, agents) if kinds is not None and strategies
                    and all(x is not None for x in strategies) else None)
     times = np.concatenate([r.step_times for r in records])
     agent_times = [r.agent_step_times for r in records if r.agent_step_times is not None]
@@ -148,7 +158,7 @@ def run_batch(scenario: Scenario, seed: int, start: int, stop: int, keep_first: 
     records = [scenario.run(run_seed(seed, k), kk) for k, kk in zip(indices, keep)]
     joint = np.array([i for i, c in enumerate(scenario.constraints) if c.kind != "input"], dtype=int)
     return _summarise(list(indices), records, keep, joint, counted_from(scenario),
-                      [c.kind for c in scenario.constraints])
+                      [c.kind for c in scenario.constraints], [getattr(c, "agent", None) for c in scenario.constraints])
 
 
 @dataclass
