@@ -20,18 +20,75 @@ class InputError(ValueError):
         self.what = what
 
 
-def as_matrix(name: str, value: Any, rows: int | None = None, cols: int | None = None) -> np.ndarray:
-    """Return ``value`` as a finite 2-D float array with the given shape (``None`` = any)."""
+MAGNITUDE_LIMIT = 1e100       # entries of matrices and vectors: beyond this, products and squares overflow
+
+
+def is_number(value: Any) -> bool:
+    """A real number: a Python/NumPy int or float, never a bool or a string (``"0.2"`` in a case file is a typo)."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, (bool, np.bool_)):
+        return f"a boolean ({'true' if value else 'false'})"
+    if isinstance(value, str):
+        return f"a string ({value[:20]!r})" if len(value) <= 20 else "a string"
+    if isinstance(value, dict):
+        return "a table"
+    if value is None:
+        return "nothing"
+    if isinstance(value, (list, tuple)):
+        return "a list"
+    return f"a {type(value).__name__}"
+
+
+def strict_numbers(name: str, value: Any, what: str) -> None:
+    """Refuse ``value`` unless it is a number or (nested) lists/arrays of numbers: no strings, booleans or tables.
+
+    ``np.array(["0.2", True], dtype=float)`` converts silently; this is the one strict reading of numbers that every
+    converter below applies first. NumPy arrays of integer or float dtype pass at once.
+    """
+    stack = [value]
+    while stack:
+        v = stack.pop()
+        if isinstance(v, np.ndarray):
+            if v.dtype.kind in "iuf":
+                continue
+            if v.dtype.kind == "O":
+                stack.extend(v.ravel().tolist())
+                continue
+            raise InputError(name, f"{what}; got an array of {v.dtype} values")
+        if isinstance(v, (list, tuple)):
+            kinds = set(map(type, v))
+            if kinds <= {float, int}:
+                continue
+            stack.extend(v)
+            continue
+        if not is_number(v):
+            raise InputError(name, f"{what}; got {_describe(v)}")
+
+
+def _finite_bounded(name: str, arr: np.ndarray, limit: float | None) -> None:
+    if not np.all(np.isfinite(arr)):
+        raise InputError(name, "must contain only finite numbers")
+    if limit is not None and arr.size and np.abs(arr).max() > limit:
+        raise InputError(name, f"entries beyond {limit:g} in magnitude (got {np.abs(arr).max():.3g}) overflow every "
+                         "product and square of the design; scale the model")
+
+
+def as_matrix(name: str, value: Any, rows: int | None = None, cols: int | None = None, *,
+              limit: float | None = MAGNITUDE_LIMIT) -> np.ndarray:
+    """Return ``value`` as a finite 2-D float array with the given shape (``None`` = any), entries within ``limit``."""
+    strict_numbers(name, value, "must be a matrix of numbers (a list of rows)")
     try:
         arr = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(name, "must be a matrix of numbers (a list of rows)") from None
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(name, "must be a matrix of numbers (a list of rows of equal length)") from None
     if arr.ndim == 1 and arr.size > 0 and cols is not None and cols == 1 and rows == arr.size:
         arr = arr.reshape(-1, 1)
     if arr.ndim != 2:
         raise InputError(name, f"must be a matrix (list of rows), got an array of {arr.ndim} dimension(s)")
-    if not np.all(np.isfinite(arr)):
-        raise InputError(name, "must contain only finite numbers")
+    _finite_bounded(name, arr, limit)
     if rows is not None and arr.shape[0] != rows:
         raise InputError(name, f"must have {rows} row(s), has {arr.shape[0]}")
     if cols is not None and arr.shape[1] != cols:
@@ -39,18 +96,27 @@ def as_matrix(name: str, value: Any, rows: int | None = None, cols: int | None =
     return arr
 
 
-def as_vector(name: str, value: Any, size: int | None = None) -> np.ndarray:
-    """Return ``value`` as a finite 1-D float array of the given size (``None`` = any)."""
+def as_vector(name: str, value: Any, size: int | None = None, *, limit: float | None = MAGNITUDE_LIMIT,
+              finite: bool = True) -> np.ndarray:
+    """Return ``value`` as a finite 1-D float array of the given size (``None`` = any), entries within ``limit``.
+
+    ``finite=False`` lets +-inf through (a box side without a bound); NaN never passes.
+    """
+    strict_numbers(name, value, "must be a list of numbers")
     try:
         arr = np.array(value, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InputError(name, "must be a list of numbers") from None
     if arr.ndim == 0:
         arr = arr.reshape(1)
     if arr.ndim != 1:
         raise InputError(name, "must be a list of numbers (a vector)")
-    if not np.all(np.isfinite(arr)):
-        raise InputError(name, "must contain only finite numbers")
+    if finite:
+        _finite_bounded(name, arr, limit)
+    else:
+        if np.any(np.isnan(arr)):
+            raise InputError(name, "must not contain NaN")
+        _finite_bounded(name, arr[np.isfinite(arr)], limit)
     if size is not None and arr.size != size:
         raise InputError(name, f"must have {size} entries, has {arr.size}")
     return arr
@@ -58,11 +124,11 @@ def as_vector(name: str, value: Any, size: int | None = None) -> np.ndarray:
 
 def as_scalar(name: str, value: Any, *, positive: bool = False, nonnegative: bool = False) -> float:
     """Return ``value`` as a finite float, optionally required to be (non)negative."""
-    if isinstance(value, bool):
-        raise InputError(name, "must be a number")
+    if not is_number(value) and not (isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf"):
+        raise InputError(name, f"must be a number; got {_describe(value)}")
     try:
         x = float(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InputError(name, "must be a number") from None
     if not np.isfinite(x):
         raise InputError(name, "must be finite")
@@ -106,6 +172,11 @@ def check_probability(name: str, p: Any) -> float:
 
 def check_covariance(name: str, value: Any, size: int | None = None) -> np.ndarray:
     """A covariance must be square, symmetric and positive semidefinite."""
+    strict_numbers(name, value, "must be a number, a list (the diagonal) or a matrix of numbers")
+    try:
+        np.ndim(value)
+    except ValueError:
+        raise InputError(name, "must be a matrix of numbers (a list of rows of equal length)") from None
     if np.ndim(value) == 0 and size is not None:
         value = float(as_scalar(name, value)) * np.eye(size)
     elif np.ndim(value) == 1 and size is not None:
@@ -135,3 +206,18 @@ def weight_matrix(name: str, value: Any, size: int, *, definite: bool) -> np.nda
     if definite and np.linalg.eigvalsh(m).min() <= 1e-12 * max(1.0, np.abs(m).max()):
         raise InputError(name, "must be positive definite")
     return m
+
+
+MAX_NOISE_SCALE = 1e6          # W_bar = scale W of (3.23): beyond 10^6 W it is no margin but another noise
+
+
+def check_noise_scale(name: str, value: Any) -> float:
+    """``terminal_noise_scale``: W_bar = scale W with 1 <= scale <= MAX_NOISE_SCALE (beyond, the designs' Riccati
+    equations overflow before they can say that the noise leaves no terminal set)."""
+    x = as_scalar(name, value)
+    if x < 1:
+        raise InputError(name, f"must be >= 1 (W_bar >= W), got {x:g}")
+    if x > MAX_NOISE_SCALE:
+        raise InputError(name, f"must be <= {MAX_NOISE_SCALE:g} (W_bar = scale W: a larger W_bar is another noise; "
+                         f"give it in [noise] cov), got {x:g}")
+    return x

@@ -14,6 +14,34 @@ from pathlib import Path
 from ._checks import InputError
 
 
+class _Refusals(Exception):
+    """Several user errors at once (``compare`` where no method has a design): one ``error:`` line each."""
+
+    def __init__(self, errors: list[tuple[str, str]]):
+        super().__init__("; ".join(f"{w}: {m}" for w, m in errors))
+        self.errors = errors
+
+
+def _one_line(text) -> str:
+    """A message on one line (a wrapped array, a solver's multi-line text): the contract's single stderr line."""
+    return " ".join(str(text).split())
+
+
+def _stdout_closed() -> bool:
+    """Whether standard output is a pipe whose reader has gone (``stochmpc cases | head -1``)."""
+    try:
+        import select
+
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & (select.POLLERR | select.POLLHUP) for _, ev in poll.poll(0))
+    except (OSError, ValueError, AttributeError):
+        return True
+
+
+EXIT_PIPE = 128 + 13      # what a shell reports for a program ended by SIGPIPE (as ``yes | head -1``)
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2, as the contract says
         where = "arguments"
@@ -136,9 +164,13 @@ def _run_like(args, methods: list[str]) -> None:
                                      agents_on_dask=actors if get_method(m).family in ("network", "tracking", "fleet") else None))
             except InputError as err:
                 # compare: a method without a design on this case is a result, not a failure of the others
-                if args.command != "compare" or (len(skipped) == len(methods) - 1 and not runs):
+                if args.command != "compare":
                     raise
                 skipped.append({"method": m, "field": err.where, "reason": err.what})
+                if not runs and len(skipped) == len(methods):       # every method failed: every reason
+                    if len(skipped) == 1:
+                        raise
+                    raise _Refusals([(s["field"], f"{s['method']}: {s['reason']}") for s in skipped]) from None
     finally:
         if executor is not None:
             executor.close()
@@ -300,24 +332,54 @@ COMMANDS = {"cases": _cmd_cases, "methods": _cmd_methods, "reproduce": _cmd_repr
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    import warnings
+
+    # a numerical warning on the way to a refusal says nothing the one error line does not (an overflow, a solver's
+    # "inaccurate"): refused input ends with that line alone; otherwise the warnings are shown, after the output
+    with warnings.catch_warnings(record=True) as caught:
+        code = _main(args)
+    if code != 2 or os.environ.get("STOCHMPC_DEBUG"):
+        for w in caught:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno, w.file, w.line)
+    return code
+
+
+def _main(args) -> int:
     try:
         if args.command == "run" and not args.method:
             from .cases import resolve_case
 
             args.method = resolve_case(args.case).controller.method
         COMMANDS[args.command](args)
+        sys.stdout.flush()          # a closed pipe is seen here, not in the interpreter's last flush
     except InputError as err:
-        sys.stderr.write(f"error: {err.where}: {err.what}\n")
+        sys.stderr.write(f"error: {_one_line(err.where)}: {_one_line(err.what)}\n")
+        return 2
+    except _Refusals as err:
+        for where, what in err.errors:
+            sys.stderr.write(f"error: {_one_line(where)}: {_one_line(what)}\n")
         return 2
     except ValueError as err:  # a library ValueError reaching here is still the user's input
-        sys.stderr.write(f"error: input: {err}\n")
+        sys.stderr.write(f"error: input: {_one_line(err)}\n")
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        if not _stdout_closed():
+            sys.stderr.write("error: internal: BrokenPipeError\n")
+            return 1
+        # the reader of our output has gone (``| head``): end quietly, as a program killed by SIGPIPE does; stdout
+        # goes to /dev/null so that the interpreter's last flush does not complain either
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return EXIT_PIPE
     except Exception as err:  # noqa: BLE001 - the contract's exit 1
         if os.environ.get("STOCHMPC_DEBUG"):
             raise
-        sys.stderr.write(f"error: internal: {type(err).__name__}: {err}\n")
+        sys.stderr.write(f"error: internal: {type(err).__name__}: {_one_line(err)}\n")
         return 1
     return 0
 

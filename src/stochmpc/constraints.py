@@ -97,15 +97,7 @@ def box_constraints(kind: str, lower, upper, p: float, size: int) -> list[Chance
 def _bound_vector(name: str, value, size: int, default: float) -> np.ndarray:
     if value is None:
         return np.full(size, default)
-    try:
-        v = np.array(value, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
-        raise InputError(name, "must be a list of numbers") from None
-    if v.size != size:
-        raise InputError(name, f"must have {size} entries, has {v.size}")
-    if np.any(np.isnan(v)):
-        raise InputError(name, "must not contain NaN")
-    return v
+    return as_vector(name, value, size, finite=False)      # +-inf: no bound on that side
 
 
 def check_dimensions(constraints: list[ChanceConstraint], system: LinearSystem) -> None:

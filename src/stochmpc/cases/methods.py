@@ -258,7 +258,13 @@ def _build_dpc(case):
         raise InputError("method", "dpc is robust against the couplings only; this case has noise (tracking.noise): "
                          "use dpsmpc-tracking")
     # the Chapter 8 keys (gains, lam) are not the Chapter 7 design's
-    design = design_dpc(spec.network, **{k: v for k, v in spec.design.items() if k not in ("gains", "lam")})
+    try:
+        design = design_dpc(spec.network, **{k: v for k, v in spec.design.items() if k not in ("gains", "lam")})
+    except InputError as err:     # the design's agents[i] is the case file's robot or [[tracking.agents]] table
+        if not err.where.startswith("agents["):
+            raise
+        table = "robots.fleet" if spec.fleet is not None or spec.plant == "unicycle" else "tracking.agents"
+        raise type(err)(table + err.where[len("agents"):], err.what) from None
     y0 = spec.y0
     for i, a in enumerate(design.agents):
         yi = y0[sum(b.C.shape[0] for b in design.agents[:i]):][:a.C.shape[0]]

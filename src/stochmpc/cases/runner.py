@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,6 +14,19 @@ from ..sim import MonteCarloResult, Scenario, monte_carlo
 from ..sim.network import NetworkScenario
 from .methods import get_method
 from .spec import CENTRAL_LIMIT, Case
+
+_collectors: list[list] = []
+
+
+@contextmanager
+def collecting_documents():
+    """Every result document made by ``run_case`` while the block runs, in order (what a report audits)."""
+    bucket: list[dict] = []
+    _collectors.append(bucket)
+    try:
+        yield bucket
+    finally:
+        _collectors.remove(bucket)
 
 
 @dataclass
@@ -55,9 +69,11 @@ def scenario_for(case: Case, method: str, steps: int | None = None, actors=None)
     if case.preview is not None and steps + case.controller.horizon > case.preview.length:
         raise InputError("--steps", f"the case's preview covers {case.preview.length - case.controller.horizon} "
                          "closed-loop steps")
+    # hard actuator limits ([[constraints]] hard = true): the plant receives the input clipped to them, whatever
+    # the method asked for, unless [simulation] saturate = false
     scenario = Scenario(case.system, case.noise, case.constraints, factory, sim.x0, steps,
                         case.controller.Q, case.controller.R, sim.constraints_from, case.measurement_noise,
-                        case.preview)
+                        case.preview, input_limits=case.input_limits)
     return design, scenario
 
 
@@ -130,7 +146,7 @@ def run_case(case: Case, method: str | None = None, *, runs: int | None = None, 
     t0 = time.perf_counter()
     design, scenario = scenario_for(case, method, steps, agents_on_dask)
     design_s = time.perf_counter() - t0
-    _check_start(scenario)
+    _check_start(scenario, circle=isinstance(case.raw.get("robots"), dict) and "circle" in case.raw["robots"])
     if agents_on_dask is not None:
         workers, executor = 1, None
     runs = case.simulation.runs if runs is None else as_int("--runs", runs, minimum=1, maximum=MAX_RUNS)
@@ -166,6 +182,11 @@ def run_case(case: Case, method: str | None = None, *, runs: int | None = None, 
         doc.update(extra)
         for row, name in zip(doc["constraints"], agent_of):
             row["agent"] = name
+    if case.tracking is None and case.network is None and any(case.constraint_hard):
+        for row, hard in zip(doc["constraints"], case.constraint_hard):
+            row["hard"] = hard              # an applied input never violates a hard row when saturate is on
+    for bucket in _collectors:
+        bucket.append(doc)
     return CaseRun(case, method, design, result, doc)
 
 
@@ -187,7 +208,11 @@ def building_fields(case: Case, result: MonteCarloResult) -> dict:
     return {"heating_energy_kwh": _mean_ci(energy), "comfort_violation_kelvin_hours": _mean_ci(kh),
             "comfort_violation_frequency": freq, "comfort_violation_frequency_per_run": _mean_ci(per_run),
             "step_hours": hours, "days": result.scenario.steps * hours / 24,
-            "energy_note": "sum over zones and steps of |u| (kW) times the step length; u < 0 (cooling) counts too"}
+            "energy_note": "sum over zones and steps of |u| (kW) times the step length, u as applied (clipped to the "
+                           "heaters' hard limits 0 <= u <= u_max when saturate is on, so no cooling)",
+            # per heater: the fraction of (run, step) pairs at which the plant got the input clipped to its limits
+            "saturated_step_fraction": ((result.saturated / (result.runs * result.scenario.steps)).tolist()
+                                        if result.saturated is not None else None)}
 
 
 def _mean_ci(v: np.ndarray) -> dict:
@@ -236,12 +261,19 @@ def tracking_fields(case: Case, result: MonteCarloResult, design, design_s: floa
     out = {"agents": names}
     pairs = net.collision_pairs
     if pairs:
+        from ..sim.montecarlo import counted_from
+        from ..sim.stats import step_statistics
+
         rows = []
+        first_of = counted_from(sc)
+        row0 = len(sc.constraints) - len(pairs)           # the collision rows close the constraint list
         for k, (i, j) in enumerate(pairs):
             hits = sum(bool(e["pair_collided"][k]) for e in extras)
             lo, hi = clopper_pearson(hits, len(extras))
+            st = step_statistics(result.violation_counts[row0 + k], result.runs, 0.0, int(first_of[row0 + k]))
             rows.append({"between": [names[i], names[j]], "p": 0.0, "collision_rate": hits / len(extras),
-                         "collision_rate_ci95": [lo, hi], "min_distance": min(e["pair_min"][k] for e in extras)})
+                         "collision_rate_ci95": [lo, hi], "min_distance": min(e["pair_min"][k] for e in extras),
+                         "worst_step": st["worst_step"], "holds": st["holds"]})
         out["collisions"] = rows
     else:
         out["collisions"] = None
@@ -286,19 +318,49 @@ def fleet_fields(result: MonteCarloResult, design, design_s: float) -> dict:
     names = list(sc.names)
     rows = []
 
-    def entry(between, p, hits, gaps):
+    from ..sim.montecarlo import counted_from
+    from ..sim.stats import step_statistics
+
+    first_of = counted_from(sc)
+    M, P, H = len(names), len(sc.pairs), len(sc.obstacle_radii)
+    at_samples = np.zeros((M + P + M * H, sc.steps), dtype=np.int64)     # per row and step: runs hit at the samples
+    for e in extras:
+        for k, t in e.get("pair_hit_steps_at_samples", ()):
+            at_samples[M + k, t] += 1
+        for i, h, t in e.get("obstacle_hit_steps_at_samples", ()):
+            at_samples[M + P + i * H + h, t] += 1
+
+    def worst(counts, p, row):
+        st = step_statistics(counts, runs, p, int(first_of[row]))
+        if st["worst_step"] is not None:       # step t is the sample interval [t tau, (t + 1) tau]
+            t = st["worst_step"]["step"]
+            st["worst_step"]["interval_s"] = [t * sc.tau, (t + 1) * sc.tau]
+        return st
+
+    def entry(between, p, row, hits, hits_s, gaps, gaps_s):
+        # collision_rate: runs with a collision along the continuous path (linear model: the closed-form ZOH
+        # minimum per sample interval; unicycle: every integration step); the constraint row `row` counts, per
+        # sample interval, the runs in collision on it: its worst step is what the per-step p bounds
         lo, hi = clopper_pearson(hits, runs)
+        st = worst(result.violation_counts[row], p, row)
         return {"between": between, "p": p, "collision_rate": hits / runs, "collision_rate_ci95": [lo, hi],
-                "min_distance": float(min(gaps))}
+                "collision_rate_at_samples": hits_s / runs,
+                "collision_rate_at_samples_ci95": list(clopper_pearson(hits_s, runs)),
+                "worst_step": st["worst_step"], "holds": st["holds"],
+                "worst_step_at_samples": worst(at_samples[row], p, row)["worst_step"],
+                "min_distance": float(min(gaps)), "min_distance_at_samples": float(min(gaps_s))}
 
     for k, (i, j) in enumerate(sc.pairs):
-        rows.append(entry([names[i], names[j]], sc.p_pair, sum(bool(e["pair_collided"][k]) for e in extras),
-                          [e["pair_min"][k] for e in extras]))
+        rows.append(entry([names[i], names[j]], sc.p_pair, M + k, sum(bool(e["pair_collided"][k]) for e in extras),
+                          sum(bool(e["pair_collided_at_samples"][k]) for e in extras),
+                          [e["pair_min"][k] for e in extras], [e["pair_min_at_samples"][k] for e in extras]))
     for i, n in enumerate(names):
-        for h in range(len(sc.obstacle_radii)):
-            rows.append(entry([n, f"obstacle {h + 1}"], sc.p_obstacle,
+        for h in range(H):
+            rows.append(entry([n, f"obstacle {h + 1}"], sc.p_obstacle, M + P + i * H + h,
                               sum(bool(e["obstacle_collided"][i][h]) for e in extras),
-                              [e["obstacle_min"][i][h] for e in extras]))
+                              sum(bool(e["obstacle_collided_at_samples"][i][h]) for e in extras),
+                              [e["obstacle_min"][i][h] for e in extras],
+                              [e["obstacle_min_at_samples"][i][h] for e in extras]))
     steps = result.runs * sc.steps
 
     def quant(hist, maximum):
@@ -308,10 +370,13 @@ def fleet_fields(result: MonteCarloResult, design, design_s: float) -> dict:
                 "max": 1e3 * maximum}
 
     any_collision = sum(any(e["pair_collided"]) or any(any(r) for r in e["obstacle_collided"]) for e in extras)
+    any_s = sum(any(e["pair_collided_at_samples"]) or any(any(r) for r in e["obstacle_collided_at_samples"])
+                for e in extras)
     lo, hi = clopper_pearson(any_collision, runs)
     dead = [dict(d, run=r) for r, e in enumerate(extras) for d in e["deadlocks"]]
     return {"agents": names, "collisions": rows,
             "runs_with_any_collision": {"rate": any_collision / runs, "ci95": [lo, hi]},
+            "runs_with_any_collision_at_samples": {"rate": any_s / runs, "ci95": list(clopper_pearson(any_s, runs))},
             "goal_reached": {n: sum(e["goal_reached"][i] for e in extras) / runs for i, n in enumerate(names)},
             "all_goals_reached": sum(all(e["goal_reached"]) for e in extras) / runs,
             "time_to_goal_s": {n: (None if any(e["time_to_goal_s"][i] is None for e in extras)
@@ -373,21 +438,17 @@ def reference_rows(case: Case, runs: list[CaseRun]) -> list[dict]:
     return out
 
 
-def _check_start(scenario) -> None:
-    """Fail early, as a user error, when the problem is infeasible at x0."""
+def _check_start(scenario, circle: bool = False) -> None:
+    """Fail early, as a user error, when the problem is infeasible at x0 (``circle``: a [robots.circle] fleet)."""
     from ..sim.fleet import FleetScenario
     from ..sim.tracking import TrackingScenario, check_start
 
     if isinstance(scenario, TrackingScenario):
         return check_start(scenario)
     if isinstance(scenario, FleetScenario):
-        agents = [f() for f in scenario.agent_factories]
-        for a, x in zip(agents, scenario.x0.reshape(len(agents), -1)):
-            try:
-                a.step(x, [])
-            except InfeasibleStart as err:
-                raise InputError("simulation.x0", str(err).split(": ", 1)[-1]) from None
-        return None
+        from .tracking import check_fleet_start
+
+        return check_fleet_start(scenario, circle)      # the first step with the initial plans heard
     if isinstance(scenario, NetworkScenario):
         return _check_start_network(scenario)
     ctrl = scenario.controller_factory()

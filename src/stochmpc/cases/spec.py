@@ -24,6 +24,7 @@ from .._checks import (
     as_matrix,
     as_scalar,
     as_vector,
+    check_noise_scale,
     check_probability,
     weight_matrix,
 )
@@ -42,14 +43,14 @@ BUILDING_KEYS = {"days", "start_day", "p_comfort", "p_input"}
 REFERENCE_KEYS = {"method", "violation", "step_time_s", "constraints", "at_step", "source"}
 SYSTEM_KEYS = {"A", "B", "Bw", "C"}
 NOISE_KEYS = {"distribution", "cov", "bound", "df", "samples"}
-CONSTRAINT_KEYS = {"kind", "a", "b", "p", "lower", "upper", "name"}
+CONSTRAINT_KEYS = {"kind", "a", "b", "p", "lower", "upper", "name", "hard"}
 CONTROLLER_KEYS = {"method", "horizon", "Q", "R", "Q_L", "tightening", "epsilon", "terminal_noise_scale",
                    "input_bounds", "disturbance_bound", "scenario_confidence", "removed_samples",
                    "terminal_inputs", "tube_inputs", "terminal_horizon", "av_loss", "av_floor", "av_cap",
                    "av_forgetting", "av_max_relaxed", "terminal_set", "overrides", "robust_policy", "gain_R",
                    "reset_policy", "qp_formulation", "explicit_regions", "gain", "variance_weights",
                    "nominal_set_scale", "terminal_constraint"}
-SIMULATION_KEYS = {"x0", "steps", "runs", "seed", "constraints_from"}
+SIMULATION_KEYS = {"x0", "steps", "runs", "seed", "constraints_from", "saturate"}
 TIGHTENINGS = ("gaussian", "cantelli", "quantile")
 
 
@@ -94,6 +95,7 @@ class SimulationSpec:
     runs: int = 100
     seed: int = 0
     constraints_from: int = 0
+    saturate: bool | None = None          # clip the applied input to the hard limits (None: yes, when there are any)
 
 
 @dataclass(frozen=True)
@@ -135,6 +137,18 @@ class Case:
     constraint_agent: tuple = ()      # network cases: the agent index of every scalar constraint
     tracking: object = None           # tracking cases (Chapter 7): a cases.tracking.TrackingSpec
     building: dict | None = None      # [building] cases: step length (h) and the comfort rows, for kWh and K h
+    constraint_hard: tuple[bool, ...] = ()   # per scalar constraint: a hard actuator limit (``hard = true``)
+
+    @property
+    def hard_input_limits(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(lower, upper), each (m,) with -inf/+inf where none: the hard input rows as actuator limits, the
+        tightest where several bound one input; None when no row is hard."""
+        return hard_limits(self.constraints, self.constraint_hard, self.system.m)
+
+    @property
+    def input_limits(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """What the simulator clips the applied input to: the hard limits, unless ``[simulation] saturate = false``."""
+        return None if self.simulation.saturate is False else self.hard_input_limits
 
     def for_method(self, method: str) -> Case:
         """The case as ``method`` sees it: its ``[controller.overrides.<method>]`` applied."""
@@ -152,6 +166,22 @@ class Case:
 
     def with_simulation(self, **changes) -> Case:
         return dataclasses.replace(self, simulation=dataclasses.replace(self.simulation, **changes))
+
+
+def hard_limits(constraints, hard, m: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(lower, upper) of the inputs from the hard rows (each a' u <= b with one nonzero a_i: u_i <= b / a_i for
+    a_i > 0, u_i >= b / a_i for a_i < 0), the tightest where several bound one input; +-inf where none."""
+    if not any(hard):
+        return None
+    lo, hi = np.full(m, -np.inf), np.full(m, np.inf)
+    for c, h in zip(constraints, hard):
+        if h:
+            i = int(np.flatnonzero(c.a)[0])
+            if c.a[i] > 0:
+                hi[i] = min(hi[i], c.b / c.a[i])
+            else:
+                lo[i] = max(lo[i], c.b / c.a[i] + 0.0)      # + 0.0: no -0
+    return lo, hi
 
 
 def _unknown_keys(table: dict, allowed: set, where: str) -> None:
@@ -202,7 +232,10 @@ def _parse_noise(t: dict, where: str, dim: int) -> NoiseModel:
     return noise
 
 
-def _parse_constraints(items, system: LinearSystem, prefix: str = "constraints"):
+def _parse_constraints(items, system: LinearSystem, prefix: str = "constraints", hard_out: list | None = None):
+    """The scalar chance constraints and the table each came from. ``hard_out``: a list that receives, per scalar
+    constraint, whether it is a hard actuator limit (``hard = true``); without it (networks, whose simulator does
+    not clip) ``hard = true`` is refused."""
     if not isinstance(items, list):
         raise InputError(prefix, f"must be an array of tables ([[{prefix}]])")
     out, source = [], []
@@ -214,8 +247,16 @@ def _parse_constraints(items, system: LinearSystem, prefix: str = "constraints")
         kind = t.get("kind")
         if kind not in KINDS:
             raise InputError(f"{where}.kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
+        hard = _boolean(f"{where}.hard", t.get("hard", False))
+        if hard and kind != "input":
+            raise InputError(f"{where}.hard", f"only an input constraint can be a hard actuator limit; this one is "
+                             f"a {kind} constraint (state and output limits stay chance constraints)")
+        if hard and hard_out is None:
+            raise InputError(f"{where}.hard", "hard actuator limits are applied by the single-system simulator only; "
+                             "this case's simulator does not clip its inputs")
         if "p" not in t:
-            raise InputError(f"{where}.p", "is required")
+            raise InputError(f"{where}.p", "is required (a hard row too: the methods still design with it as a "
+                             "chance constraint; hard only makes the simulator clip the applied input)")
         p = check_probability(f"{where}.p", t["p"])
         size = {"state": system.n, "input": system.m, "output": None if system.C is None else system.C.shape[0]}[kind]
         if size is None:
@@ -228,6 +269,9 @@ def _parse_constraints(items, system: LinearSystem, prefix: str = "constraints")
                 if "a" not in t or "b" not in t:
                     raise InputError("a" if "a" not in t else "b", "is required with the other")
                 a = as_vector("a", t["a"], size)
+                if hard and np.count_nonzero(a) != 1:
+                    raise InputError("hard", f"a hard limit bounds one input: its a must have exactly one nonzero "
+                                     f"entry, has {np.count_nonzero(a)} (a row mixing inputs is no actuator limit)")
                 cons = [ChanceConstraint(kind, a, as_scalar("b", t["b"]), p, str(t.get("name", "")))]
             else:
                 cons = box_constraints(kind, t.get("lower"), t.get("upper"), p, size)
@@ -237,6 +281,8 @@ def _parse_constraints(items, system: LinearSystem, prefix: str = "constraints")
             raise InputError(f"{where}.{err.where}", err.what) from None
         out += cons
         source += [i] * len(cons)
+        if hard_out is not None:
+            hard_out += [hard] * len(cons)
     return tuple(out), tuple(source)
 
 
@@ -255,9 +301,7 @@ def _parse_controller(t: dict, system: LinearSystem) -> ControllerSpec:
     eps = as_scalar("controller.epsilon", t.get("epsilon", 0.2))
     if not 0 < eps <= 1:
         raise InputError("controller.epsilon", f"must lie in (0, 1], got {eps:g}")
-    scale = as_scalar("controller.terminal_noise_scale", t.get("terminal_noise_scale", 1.0))
-    if scale < 1:
-        raise InputError("controller.terminal_noise_scale", f"must be >= 1 (W_bar >= W), got {scale:g}")
+    scale = check_noise_scale("controller.terminal_noise_scale", t.get("terminal_noise_scale", 1.0))
     return ControllerSpec(
         method=method, horizon=as_int("controller.horizon", t["horizon"], minimum=1, maximum=MAX_HORIZON),
         Q=weight_matrix("controller.Q", t.get("Q", 1.0), system.n, definite=False),
@@ -350,7 +394,8 @@ def _parse_simulation(t: dict, system: LinearSystem) -> SimulationSpec:
         steps=as_int("simulation.steps", t.get("steps", 20), minimum=1, maximum=MAX_STEPS),
         runs=as_int("simulation.runs", t.get("runs", 100), minimum=1, maximum=MAX_RUNS),
         seed=as_int("simulation.seed", t.get("seed", 0), minimum=0, maximum=MAX_SEED),
-        constraints_from=as_int("simulation.constraints_from", t.get("constraints_from", 0), minimum=0))
+        constraints_from=as_int("simulation.constraints_from", t.get("constraints_from", 0), minimum=0),
+        saturate=_boolean("simulation.saturate", t["saturate"]) if "saturate" in t else None)
 
 
 def _expand_building(data: dict):
@@ -380,9 +425,13 @@ def _expand_building(data: dict):
     for i in range(3):
         e = [0.0] * 3
         e[i] = 1.0
-        cons.append({"kind": "input", "a": e, "b": U_MAX[i], "p": p_u, "name": f"u{i + 1} <= {U_MAX[i]:g} kW"})
+        # the heaters' range is physical: hard limits, applied to every method's input by the simulator; p_u is
+        # what the methods that treat input rows as chance constraints (p-SMPC) design with
+        cons.append({"kind": "input", "a": e, "b": U_MAX[i], "p": p_u, "name": f"u{i + 1} <= {U_MAX[i]:g} kW",
+                     "hard": True})
         deltas.append(np.zeros(b.offset.shape[0]))
-        cons.append({"kind": "input", "a": [-v for v in e], "b": 0.0, "p": p_u, "name": f"u{i + 1} >= 0"})
+        cons.append({"kind": "input", "a": [-v for v in e], "b": 0.0, "p": p_u, "name": f"u{i + 1} >= 0",
+                     "hard": True})
         deltas.append(np.zeros(b.offset.shape[0]))
     del lo, up
     out = dict(data)
@@ -424,9 +473,19 @@ def case_from_dict(data: dict, default_name: str = "case") -> Case:
         mnoise = _parse_noise(_table(data, "measurement_noise"), "measurement_noise", system.C.shape[0])
     if "constraints" not in data:
         raise InputError("constraints", "at least one [[constraints]] table is required")
-    constraints, source = _parse_constraints(data["constraints"], system)
+    hard: list[bool] = []
+    constraints, source = _parse_constraints(data["constraints"], system, hard_out=hard)
     controller = _parse_controller(_table(data, "controller"), system)
     simulation = _parse_simulation(_table(data, "simulation"), system)
+    if simulation.saturate and not any(hard):
+        raise InputError("simulation.saturate", "no [[constraints]] row has hard = true: there is no limit to clip "
+                         "the input to (mark the actuator's input rows hard = true)")
+    limits = hard_limits(constraints, hard, system.m)
+    if limits is not None and np.any(limits[0] > limits[1]):
+        i = int(np.flatnonzero(limits[0] > limits[1])[0])
+        j = max(k for k, (c, h) in enumerate(zip(constraints, hard)) if h and c.a[i] != 0)
+        raise InputError(f"constraints[{source[j]}].hard", f"the hard limits of input {i} leave no value: lower "
+                         f"{limits[0][i]:g} > upper {limits[1][i]:g}")
     overrides = _parse_overrides(_table(data, "controller"), system)
     if preview is not None and simulation.steps + controller.horizon > preview.length:
         raise InputError("simulation.steps", f"the preview covers {preview.length} steps; steps + horizon = "
@@ -438,7 +497,8 @@ def case_from_dict(data: dict, default_name: str = "case") -> Case:
     return Case(name=name, description=str(data.get("description", "")), section=str(data.get("section", "")),
                 system=system, noise=noise, constraints=constraints, constraint_source=source,
                 controller=controller, simulation=simulation, measurement_noise=mnoise, raw=data,
-                reference=reference, preview=preview, method_controllers=overrides, building=building_info)
+                reference=reference, preview=preview, method_controllers=overrides, building=building_info,
+                constraint_hard=tuple(hard))
 
 
 CENTRAL_LIMIT = 512   # collective states up to which a network case also carries the centralised problem
@@ -502,16 +562,15 @@ def _tracking_case(data: dict, default_name: str) -> Case:
     tight = ctrl.get("tightening", "gaussian")
     if tight not in ("gaussian", "cantelli"):
         raise InputError("controller.tightening", f"must be 'gaussian' or 'cantelli', got {tight!r}")
-    tns = as_scalar("controller.terminal_noise_scale", ctrl.get("terminal_noise_scale", 1.0))
-    if tns < 1:
-        raise InputError("controller.terminal_noise_scale", f"must be >= 1 (W_bar >= W), got {tns:g}")
+    tns = check_noise_scale("controller.terminal_noise_scale", ctrl.get("terminal_noise_scale", 1.0))
     horizon = as_int("controller.horizon", ctrl.get("horizon", 3), minimum=1, maximum=MAX_HORIZON)
     gain = ctrl.get("gain", "auto")
     if gain not in ("auto", "lq", "lmi"):
         raise InputError("controller.gain", f"must be 'auto', 'lq' or 'lmi', got {gain!r}")
     Q = [weight_matrix("controller.Q", ctrl.get("Q", 1.0), a.n, definite=True) for a in net.agents]
     R = [weight_matrix("controller.R", ctrl.get("R", 1.0), a.m, definite=True) for a in net.agents]
-    options = {"T": ctrl.get("T", 1.0), **design_options(ctrl), "N": horizon, "gain": gain, "Q": Q, "R": R,
+    T = [weight_matrix("controller.T", ctrl.get("T", 1.0), a.p, definite=True) for a in net.agents]
+    options = {"T": T, **design_options(ctrl), "N": horizon, "gain": gain, "Q": Q, "R": R,
                "tau": spec.tau, **spec.design}
     if "lam" in ctrl:
         options["lam"] = as_scalar("controller.lam", ctrl["lam"], positive=True)
@@ -534,6 +593,14 @@ def _tracking_case(data: dict, default_name: str) -> Case:
                 simulation=simulation, raw=data, tracking=spec)
 
 
+def _rate(where: str, value) -> float:
+    """A published violation rate: a frequency in [0, 1] (of the constraints' union, disjoint sides summed)."""
+    x = as_scalar(where, value, nonnegative=True)
+    if x > 1:
+        raise InputError(where, f"a violation rate lies in [0, 1], got {x:g}")
+    return x
+
+
 def _parse_reference(items, n_constraints: int, steps: int) -> tuple[Reference, ...]:
     from .methods import METHODS
 
@@ -550,26 +617,45 @@ def _parse_reference(items, n_constraints: int, steps: int) -> tuple[Reference, 
             raise InputError(f"{where}.method", f"unknown method {method!r}; one of {', '.join(METHODS)}")
         cons = t.get("constraints", [0])
         if (not isinstance(cons, list) or not cons
-                or not all(isinstance(c, int) and 0 <= c < n_constraints for c in cons)):
+                or not all(isinstance(c, int) and not isinstance(c, bool) and 0 <= c < n_constraints for c in cons)):
             raise InputError(f"{where}.constraints", f"must list scalar constraint indices in 0..{n_constraints - 1}")
         at = t.get("at_step")
         if at is not None:
             at = as_int(f"{where}.at_step", at, minimum=0)
         out.append(Reference(
             method=method, constraints=tuple(cons), at_step=at, source=str(t.get("source", "")),
-            violation=as_scalar(f"{where}.violation", t["violation"], nonnegative=True) if "violation" in t else None,
+            violation=_rate(f"{where}.violation", t["violation"]) if "violation" in t else None,
             step_time_s=(as_scalar(f"{where}.step_time_s", t["step_time_s"], nonnegative=True)
                          if "step_time_s" in t else None)))
     return tuple(out)
+
+
+MAX_CASE_BYTES = 32_000_000     # read before parsing: the TOML parser takes ~5 s per MB
+
+
+def _robots_listed(text: str) -> None:
+    """Robots listed one by one beyond the cap, refused before the TOML parser spends minutes on them."""
+    from .tracking import MAX_ROBOTS
+
+    count = text.count("[[robots.fleet]]")
+    if count > MAX_ROBOTS:
+        raise InputError("robots.fleet", f"at most {MAX_ROBOTS} robots, got {count}")
 
 
 def load_case_file(path) -> Case:
     """Read and validate a TOML case file."""
     path = Path(path)
     try:
+        size = path.stat().st_size
+        if size > 16 * MAX_CASE_BYTES:
+            raise InputError(path.name, f"a case file of {size / 1e6:.0f} MB is beyond {MAX_CASE_BYTES / 1e6:.0f} MB")
         text = path.read_text()
     except OSError as err:
         raise InputError(str(path), f"cannot read case file ({err.strerror})") from None
+    _robots_listed(text)
+    if size > MAX_CASE_BYTES:
+        raise InputError(path.name, f"a case file of {size / 1e6:.0f} MB is beyond {MAX_CASE_BYTES / 1e6:.0f} MB "
+                         "(give measured noise samples as fewer rows)")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .._checks import InputError, as_int, as_scalar, check_probability
+from .._checks import InputError, as_int, as_scalar, check_probability, strict_numbers
 from ..network import CollisionPair, CouplingConstraint, InteractionNetwork, OutputCoupling, TrackingSubsystem
 
 TRACKING_KEYS = {"tau", "goal_tolerance", "deadlock_window_s", "deadlock_motion", "agents", "couplings", "constraints",
@@ -24,6 +24,8 @@ ROBOT_KEYS = {"area", "tau", "radius", "v_max", "a_max", "substeps", "v_min", "g
 FLEET_KEYS = {"name", "start", "goal", "heading", "radius", "setpoints"}
 CIRCLE_KEYS = {"robots", "radius", "centre"}
 DESIGN_KEYS = ("T", "gamma", "epsilon", "reference_weight", "z_fraction", "terminal_share", "gain_R")
+MAX_ROBOTS = 4096      # a fleet, generated ([robots.circle]) or listed one by one ([[robots.fleet]])
+REACH = 1e9            # a fleet without [robots] area moves within |x|, |y| <= REACH
 
 
 @dataclass(frozen=True, eq=False)
@@ -53,9 +55,10 @@ class TrackingSpec:
 
 
 def _mat(where, v):
+    strict_numbers(where, v, "must be a matrix of numbers (a list of rows)")
     try:
         a = np.array(v, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InputError(where, "must be a matrix of numbers (a list of rows)") from None
     if a.ndim == 1:
         a = a[None, :] if a.size else a.reshape(0, 0)
@@ -65,12 +68,14 @@ def _mat(where, v):
 
 
 def _vec(where, v, size=None):
-    if isinstance(v, bool) or isinstance(v, str) or isinstance(v, dict):
-        raise InputError(where, "must be a list of numbers")
+    strict_numbers(where, v, "must be a list of numbers")
     try:
-        a = np.array(v, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
+        a = np.array(v, dtype=float)
+    except (TypeError, ValueError, OverflowError):
         raise InputError(where, "must be a list of numbers") from None
+    if a.ndim > 1:
+        raise InputError(where, "must be a list of numbers (a vector), not a matrix")
+    a = a.reshape(-1)
     if not np.all(np.isfinite(a)) or np.abs(a).max(initial=0) > 1e100:
         raise InputError(where, "must hold finite numbers")
     if size is not None and a.size != size:
@@ -84,6 +89,23 @@ def _keys(t, allowed, where):
     extra = sorted(set(t) - allowed)
     if extra:
         raise InputError(f"{where}.{extra[0]}", f"unknown key; allowed: {', '.join(sorted(allowed))}")
+
+
+MAX_TAU_S = 1e4         # a sampling period beyond ~3 h is no closed loop of robots or tanks
+
+
+def _tau(where, v) -> float:
+    tau = as_scalar(where, v, positive=True)
+    if tau > MAX_TAU_S:
+        raise InputError(where, f"a sampling period must be <= {MAX_TAU_S:g} s, got {tau:g}")
+    return tau
+
+
+def _tables(where, v) -> list:
+    """An array of tables ([[...]]), possibly empty."""
+    if not isinstance(v, list) or not all(isinstance(x, dict) for x in v):
+        raise InputError(where, f"must be an array of tables ([[{where}]])")
+    return v
 
 
 def _prefixed(where, build):
@@ -134,14 +156,14 @@ def parse_tracking(data: dict) -> TrackingSpec:
         x0.append(_vec(f"{w}.x0", a.get("x0", np.zeros(sub.n)), sub.n))
         sps.append(_setpoints(f"{w}.setpoints", a.get("setpoints"), sub.p))
     couplings = []
-    for k, c in enumerate(t.get("couplings", [])):
+    for k, c in enumerate(_tables("tracking.couplings", t.get("couplings", []))):
         w = f"tracking.couplings[{k}]"
         _keys(c, {"to", "from", "L"}, w)
         if "L" not in c:
             raise InputError(f"{w}.L", "missing")
         couplings.append(OutputCoupling(str(c.get("to")), str(c.get("from")), _mat(f"{w}.L", c["L"])))
     cons = []
-    for k, c in enumerate(t.get("constraints", [])):
+    for k, c in enumerate(_tables("tracking.constraints", t.get("constraints", []))):
         w = f"tracking.constraints[{k}]"
         _keys(c, {"H", "l", "name", "p"}, w)
         if not isinstance(c.get("H"), dict):
@@ -150,7 +172,7 @@ def parse_tracking(data: dict) -> TrackingSpec:
         cons.append(CouplingConstraint({str(n): _vec(f"{w}.H.{n}", r) for n, r in c["H"].items()},
                                        as_scalar(f"{w}.l", c.get("l")), str(c.get("name", f"coupling {k}")), pc))
     net = _prefixed("tracking", lambda: InteractionNetwork(tuple(agents), tuple(couplings), tuple(cons)))
-    tau = as_scalar("tracking.tau", t.get("tau", 1.0), positive=True)
+    tau = _tau("tracking.tau", t.get("tau", 1.0))
     stochastic = None
     if Ws:
         if len(Ws) != len(agents):
@@ -181,7 +203,7 @@ def unicycle_model(tau: float):
 def circle_fleet(c) -> list[dict]:
     """``[robots.circle]``: n robots evenly on a circle, each going to the antipodal point."""
     _keys(c, CIRCLE_KEYS, "robots.circle")
-    n = as_int("robots.circle.robots", c.get("robots"), minimum=2, maximum=4096)
+    n = as_int("robots.circle.robots", c.get("robots"), minimum=2, maximum=MAX_ROBOTS)
     rc = as_scalar("robots.circle.radius", c.get("radius"), positive=True)
     centre = _vec("robots.circle.centre", c.get("centre", [0.0, 0.0]), 2)
     ang = 2 * np.pi * np.arange(n) / n
@@ -191,10 +213,17 @@ def circle_fleet(c) -> list[dict]:
 
 
 def _noise(where, v, n=4) -> np.ndarray:
-    if np.ndim(v) == 0:
+    strict_numbers(where, v, "must be a number, a list (the diagonal) or a matrix of numbers")
+    try:
+        dims = np.ndim(v)
+    except ValueError:
+        raise InputError(where, "must be a matrix of numbers (a list of rows of equal length)") from None
+    if dims == 0:
         s = as_scalar(where, v, nonnegative=True)
+        if s > 1e100:
+            raise InputError(where, f"a variance beyond 1e+100 overflows the design, got {s:g}")
         return s * np.eye(n)
-    if np.ndim(v) == 1:
+    if dims == 1:
         d = _vec(where, v, n)
         if np.any(d < 0):
             raise InputError(where, "a diagonal covariance needs entries >= 0")
@@ -204,18 +233,59 @@ def _noise(where, v, n=4) -> np.ndarray:
     return check_covariance(where, _mat(where, v), n)
 
 
+def _radius(where, v, point: bool) -> float:
+    rad = as_scalar(where, v)
+    if rad <= 0 and not (point and rad == 0):
+        raise InputError(where, f"a robot radius must be > 0 (a point robot: radius = 0 with point = true), got {rad:g}")
+    if rad > REACH:
+        raise InputError(where, f"must be <= {REACH:g}, got {rad:g}")
+    return rad
+
+
+def _reach(where, pos: np.ndarray) -> np.ndarray:
+    if np.any(np.abs(pos) > REACH):
+        raise InputError(where, f"a position must lie within +-{REACH:g} in x and y, got {pos.tolist()}")
+    return pos
+
+
+def _check_start_overlaps(starts, names) -> None:
+    """No two robots overlap at the start: the pairs closer than the largest sum of radii from a KD-tree
+    (O(M log M)), then each one's own radii; the robot named is the later one of the first such pair, as listed."""
+    from scipy.spatial import cKDTree
+
+    if len(starts) < 2:
+        return
+    pts = np.array([s for s, _ in starts])
+    rad = np.array([r for _, r in starts])
+    reach = max(2 * float(rad.max()), 1e-9)
+    close = cKDTree(pts).query_pairs(reach, output_type="ndarray")
+    if close.size == 0:
+        return
+    i, j = close[:, 0], close[:, 1]
+    gap = np.hypot(*(pts[i] - pts[j]).T)
+    need = np.maximum(rad[i] + rad[j], 1e-9)
+    bad = gap < need
+    if not bad.any():
+        return
+    first, later = np.minimum(i, j)[bad], np.maximum(i, j)[bad]
+    k = int(np.lexsort((first, later))[0])
+    a, b = int(first[k]), int(later[k])
+    raise InputError(f"robots.fleet[{b}].start", f"robot {names[b]!r} overlaps robot {names[a]!r} at the start: "
+                     f"their centres are {gap[bad][k]:.4g} apart, their radii need {need[bad][k]:.4g}")
+
+
 def _parse_robots(r) -> TrackingSpec:
     _keys(r, ROBOT_KEYS, "robots")
-    tau = as_scalar("robots.tau", r.get("tau", 0.5), positive=True)
+    tau = _tau("robots.tau", r.get("tau", 0.5))
     area = _vec("robots.area", r["area"], 2) if "area" in r else None
     if area is not None and np.any(area <= 0):
         raise InputError("robots.area", "width and height must be > 0")
     v_max = as_scalar("robots.v_max", r.get("v_max", 8.0), positive=True)
     a_max = as_scalar("robots.a_max", r.get("a_max", 10.0), positive=True)
-    radius = r.get("radius", 3.75)
     point = r.get("point", False)
     if not isinstance(point, bool):
         raise InputError("robots.point", "must be true or false")
+    radius = _radius("robots.radius", r.get("radius", 3.75), point)
     if "circle" in r:
         if "fleet" in r:
             raise InputError("robots.circle", "give [robots.circle] or [[robots.fleet]], not both")
@@ -224,50 +294,57 @@ def _parse_robots(r) -> TrackingSpec:
         fleet = r.get("fleet")
     if not isinstance(fleet, list) or not fleet:
         raise InputError("robots.fleet", "give at least one [[robots.fleet]] robot")
+    if len(fleet) > MAX_ROBOTS:        # before any work: as [robots.circle] robots
+        raise InputError("robots.fleet", f"at most {MAX_ROBOTS} robots, got {len(fleet)}")
     A, B, C = unicycle_model(tau)
     obstacles = []
-    for k, o in enumerate(r.get("obstacles", [])):
+    for k, o in enumerate(_tables("robots.obstacles", r.get("obstacles", []))):
         w = f"robots.obstacles[{k}]"
         _keys(o, {"centre", "radius"}, w)
         orad = as_scalar(f"{w}.radius", o.get("radius"), positive=True)
-        obstacles.append((_vec(f"{w}.centre", o.get("centre"), 2), orad))
+        if orad > REACH:
+            raise InputError(f"{w}.radius", f"must be <= {REACH:g}, got {orad:g}")
+        obstacles.append((_reach(f"{w}.centre", _vec(f"{w}.centre", o.get("centre"), 2)), orad))
     agents, x0, sps, heads, radii, starts = [], [], [], [], {}, []
-    big = np.array([1e9, 1e9])
-    for k, f in enumerate(fleet):
-        w = f"robots.fleet[{k}]"
-        _keys(f, FLEET_KEYS, w)
-        name = f.get("name", f"r{k + 1}")
-        if not isinstance(name, str) or not name:
-            raise InputError(f"{w}.name", "must be a non-empty string")
-        rad = as_scalar(f"{w}.radius", f.get("radius", radius))
-        if rad <= 0 and not (point and rad == 0):
-            raise InputError(f"{w}.radius", "a robot radius must be > 0 (a point robot: radius = 0 with point = true)")
-        start = _vec(f"{w}.start", f.get("start"), 2)
-        if "setpoints" in f:
-            sp = _setpoints(f"{w}.setpoints", f["setpoints"], 2)
-        else:
-            sp = ((0, tuple(_vec(f"{w}.goal", f.get("goal"), 2).tolist())),)
-        box = area if area is not None else big
-        for pos, where in [(start, f"{w}.start")] + [(np.array(y), f"{w}.goal") for _, y in sp]:
-            if area is not None and (np.any(pos < rad) or np.any(pos > box - rad)):
-                raise InputError(where, f"robot {name!r} (radius {rad:g}) must lie inside the {area[0]:g} x "
-                                 f"{area[1]:g} area")
-            for h, (c, orad) in enumerate(obstacles):
-                if np.hypot(*(pos - c)) < rad + orad:
-                    raise InputError(where, f"robot {name!r} at {pos.tolist()} lies inside obstacle {h + 1}")
-        for j, (other, orad) in enumerate(starts):
-            if np.hypot(*(start - other)) < max(rad + orad, 1e-9):
-                raise InputError(f"{w}.start", f"robot {name!r} overlaps robot {agents[j].name!r} at the start")
-        starts.append((start, rad))
-        lower = [rad, -v_max, rad, -v_max] if area is not None else [-1e9, -v_max, -1e9, -v_max]
-        upper = [box[0] - rad, v_max, box[1] - rad, v_max]
-        agents.append(_prefixed(w, lambda name=name, lower=lower, upper=upper: TrackingSubsystem(
-            name, A, B, C, lower, upper, [-a_max, -a_max], [a_max, a_max])))
-        radii[name] = max(rad, 1e-12)
-        x0.append([start[0], 0.0, start[1], 0.0])
-        sps.append(sp)
-        goal = np.array(sp[0][1])
-        heads.append(as_scalar(f"{w}.heading", f.get("heading", float(np.arctan2(*(goal - start)[::-1])))))
+    big = np.array([REACH, REACH])
+    try:
+        for k, f in enumerate(fleet):
+            w = f"robots.fleet[{k}]"
+            _keys(f, FLEET_KEYS, w)
+            name = f.get("name", f"r{k + 1}")
+            if not isinstance(name, str) or not name:
+                raise InputError(f"{w}.name", "must be a non-empty string")
+            rad = _radius(f"{w}.radius", f["radius"], point) if "radius" in f else radius
+            start = _reach(f"{w}.start", _vec(f"{w}.start", f.get("start"), 2))
+            if "setpoints" in f:
+                sp = _setpoints(f"{w}.setpoints", f["setpoints"], 2)
+                for k2, (_, y) in enumerate(sp):
+                    _reach(f"{w}.setpoints[{k2}].y", np.array(y))
+            else:
+                sp = ((0, tuple(_reach(f"{w}.goal", _vec(f"{w}.goal", f.get("goal"), 2)).tolist())),)
+            box = area if area is not None else big
+            for pos, where in [(start, f"{w}.start")] + [(np.array(y), f"{w}.goal") for _, y in sp]:
+                if area is not None and (np.any(pos < rad) or np.any(pos > box - rad)):
+                    raise InputError(where, f"robot {name!r} (radius {rad:g}) must lie inside the {area[0]:g} x "
+                                     f"{area[1]:g} area")
+                for h, (c, orad) in enumerate(obstacles):
+                    if np.hypot(*(pos - c)) < rad + orad:
+                        raise InputError(where, f"robot {name!r} at {pos.tolist()} lies inside obstacle {h + 1}")
+            starts.append((start, rad))
+            lower = [rad, -v_max, rad, -v_max] if area is not None else [-1e9, -v_max, -1e9, -v_max]
+            upper = [box[0] - rad, v_max, box[1] - rad, v_max]
+            agents.append(_prefixed(w, lambda name=name, lower=lower, upper=upper: TrackingSubsystem(
+                name, A, B, C, lower, upper, [-a_max, -a_max], [a_max, a_max])))
+            radii[name] = max(rad, 1e-12)
+            x0.append([start[0], 0.0, start[1], 0.0])
+            sps.append(sp)
+            goal = np.array(sp[0][1])
+            heads.append(as_scalar(f"{w}.heading", f.get("heading", float(np.arctan2(*(goal - start)[::-1])))))
+        _check_start_overlaps(starts, [a.name for a in agents])
+    except InputError as err:      # a generated robot's position is the circle's: name the field the user wrote
+        if "circle" in r and err.where.startswith("robots.fleet[") and err.where.endswith((".start", ".goal")):
+            raise InputError("robots.circle.radius", err.what) from None
+        raise
     names = [a.name for a in agents]
     pairs = tuple(CollisionPair(a, b) for i, a in enumerate(names) for b in names[i + 1:])
     net = _prefixed("robots", lambda: InteractionNetwork(tuple(agents), pairs=pairs, radii=radii))
@@ -315,7 +392,56 @@ def design_options(controller: dict) -> dict:
     """The dpc design's keyword arguments from ``[controller]``."""
     out = {}
     for key in DESIGN_KEYS:
-        if key in controller:
+        if key in controller and key != "T":        # T: one weight per agent, read by the case (spec.py)
             v = controller[key]
             out[key] = v if key in ("T", "gain_R") else as_scalar(f"controller.{key}", v)
     return out
+
+
+def check_fleet_start(sc, circle: bool = False) -> None:
+    """A fleet's first step as the simulator makes it (every robot hears the others' initial plans), refused as a
+    user error naming the robot's start.
+
+    First the pairs whose starts lie inside their collision rows' room (radii with the margin, plus the steady
+    spread f(p_ij) z_bar of the pair tightening): the pairs within the largest such room from a KD-tree, so M
+    robots cost O(M log M); then each robot's problem (8.48) with its inbox.
+    """
+    import dataclasses
+
+    from scipy.spatial import cKDTree
+
+    from ..control.base import InfeasibleStart
+    from ..sim.fleet import _deliver
+    from ..sim.network import InProcessAgents
+
+    def where(k: int) -> str:
+        return "robots.circle.radius" if circle else f"robots.fleet[{k}].start"
+
+    runtime = InProcessAgents(sc.agent_factories)
+    agents = runtime.agents
+    M = len(agents)
+    xs = np.asarray(sc.x0, dtype=float).reshape(M, -1)
+    pos = xs[:, [0, 2]]
+    if M > 1:
+        rad = np.array([float(a.design.radius) for a in agents])
+        spread = np.array([float(getattr(a, "_zbar_max_pair", 0.0)) for a in agents])
+        close = cKDTree(pos).query_pairs(2 * rad.max() + spread.max(), output_type="ndarray")
+        if close.size:
+            i, j = np.minimum(close[:, 0], close[:, 1]), np.maximum(close[:, 0], close[:, 1])
+            gap = np.hypot(*(pos[i] - pos[j]).T)
+            need = rad[i] + rad[j] + np.maximum(spread[i], spread[j])
+            bad = np.flatnonzero(gap < need)
+            if bad.size:
+                k = bad[np.lexsort((i[bad], j[bad]))[0]]
+                a, b = int(i[k]), int(j[k])
+                raise InputError(where(b), f"robot {sc.names[b]!r} starts {gap[k]:.4g} from robot {sc.names[a]!r}; "
+                                 f"their collision rows (8.33) need at least {need[k]:.4g} (radii with margin "
+                                 f"{rad[a] + rad[b]:.4g} plus the pair tightening {need[k] - rad[a] - rad[b]:.3g} at "
+                                 "p_pair): move the start apart")
+    inboxes, _, _ = _deliver(runtime.initial_outboxes(), pos, dataclasses.replace(sc, message_loss=0.0),
+                             np.random.default_rng(0))
+    for k, (agent, x, inbox) in enumerate(zip(agents, xs, inboxes)):
+        try:
+            agent.step(x, inbox)
+        except InfeasibleStart as err:
+            raise InputError(where(k), str(err).split(": ", 1)[-1]) from None

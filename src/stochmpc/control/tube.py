@@ -184,7 +184,10 @@ class TubeMPC:
             self.info = StepInfo(fallback=True, infeasible=not ok,
                                  cost=float(0.5 * v @ self._H @ v + f @ v + x @ self._Y @ x + cross))
         else:
-            raise InfeasibleStart(f"x0: the {self.method} problem is infeasible at {np.array2string(x, precision=4)}")
+            # the worst-case tube is what method 'robust' runs with robust_policy = "tube"
+            name = "robust (fixed-gain tube)" if d.tightening == "worst-case" else self.method
+            raise InfeasibleStart(f"x0: the {name} problem is infeasible at "
+                                  f"{np.array2string(x, precision=4, max_line_width=10**6)}")
         self._v_prev = v
         self.t += 1
         return v[: d.m] + d.K @ x

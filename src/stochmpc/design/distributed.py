@@ -381,10 +381,16 @@ def lmi_gains(network: Network, Q, R, weights) -> list[np.ndarray]:
         cons.append(0.5 * (small + small.T) >> 0)
         objective = objective + cp.trace(Q[i] @ Y) + cp.trace(Zs[i])
     prob = cp.Problem(cp.Minimize(objective / scale), cons)
-    try:
-        prob.solve(solver=cp.CLARABEL)
-    except cp.error.SolverError:
-        prob.solve(solver=cp.SCS, eps=1e-8, max_iters=20000)
+    import warnings
+
+    # cvxpy's "Solution may be inaccurate" says nothing to the user: the status is read below and the gain it gives
+    # is checked against (6.13) by the caller
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Solution may be inaccurate", category=UserWarning)
+        try:
+            prob.solve(solver=cp.CLARABEL)
+        except cp.error.SolverError:
+            prob.solve(solver=cp.SCS, eps=1e-8, max_iters=20000)
     if prob.status not in ("optimal", "optimal_inaccurate") or Ys[0].value is None:
         raise InputError("controller.gain", f"the decentralised-gain LMI has no solution ({prob.status}): no "
                          "decentralised K makes the variance bound (6.13) contract (Assumptions 2 and 4)")

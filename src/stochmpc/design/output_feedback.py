@@ -331,8 +331,12 @@ def _terminal_weights(AK, AL, B, C, K, L, Qbar, Q_L, open_loop: bool):
     margin = 1e-6 * max(1.0, float(np.trace(QT)))     # strict, so that solver tolerance cannot break (5.17)
     prob = cp.Problem(cp.Minimize(cp.trace(SL) + cp.trace(S)),
                       [0.5 * (M + M.T) >> margin * np.eye(2 * n), SL >> 0, S >> 0])
+    import warnings
+
     try:
-        prob.solve(solver=cp.CLARABEL)
+        with warnings.catch_warnings():     # an inaccurate solution is refused below: cvxpy's warning adds nothing
+            warnings.filterwarnings("ignore", message="Solution may be inaccurate", category=UserWarning)
+            prob.solve(solver=cp.CLARABEL)
     except cp.error.SolverError:
         prob = None
     if prob is None or prob.status != cp.OPTIMAL:

@@ -25,7 +25,7 @@ import numpy as np
 import scipy.linalg as sla
 from scipy.optimize import linprog
 
-from .._checks import InputError, as_int, as_scalar, weight_matrix
+from .._checks import MAGNITUDE_LIMIT, WEIGHT_LIMIT, InputError, as_int, as_scalar, strict_numbers, weight_matrix
 from ..network import InteractionNetwork
 from ..sets.invariant import maximal_positive_invariant
 from ..sets.polytope import Polytope
@@ -426,10 +426,16 @@ def design_dpc(net: InteractionNetwork, Q=1.0, R=1.0, T=1.0, *, N: int = 3, gamm
         raise InputError("robots.pair_rotation", "must lie in (0, 1]")
     if gain not in ("auto", "lq", "lmi"):
         raise InputError("controller.gain", f"must be 'auto', 'lq' or 'lmi', got {gain!r}")
+    if reference_weight > WEIGHT_LIMIT:
+        raise InputError("controller.reference_weight", f"must be <= {WEIGHT_LIMIT:g}, got {reference_weight:g}")
+    strict_numbers("controller.epsilon", epsilon, "must be > 0 (one value, or one per agent)")
     eps = np.broadcast_to(np.asarray(epsilon, dtype=float).reshape(-1), (net.M,)) \
         if np.ndim(epsilon) == 0 or np.size(epsilon) == 1 else np.asarray(epsilon, dtype=float)
     if eps.size != net.M or not np.all(np.isfinite(eps)) or np.any(eps <= 0):
         raise InputError("controller.epsilon", "must be > 0 (one value, or one per agent)")
+    if np.any(eps > MAGNITUDE_LIMIT):
+        raise InputError("controller.epsilon", f"a rate bound beyond {MAGNITUDE_LIMIT:g} overflows the design, got "
+                         f"{eps.max():g}")
     Qs = _per_agent("controller.Q", Q, net, "n", True)
     Rs = _per_agent("controller.R", R, net, "m", True)
     Ts = _per_agent("controller.T", T, net, "p", True)

@@ -332,7 +332,7 @@ def exp_building_tradeoff(ctx: Context) -> dict:
             except InputError as err:       # a knob value the method has no design or start for: a finding
                 knob_key = {"w_max": knob} if method == "robust" else ({"p": knob} if knob is not None else {})
                 rows.append(row("heating energy per run (kWh)", None, None, method=method,
-                                status=" ".join(str(err).split())[:160], **knob_key))
+                                status="no design: " + " ".join(str(err).split())[:160], **knob_key))
                 continue
             points[_label(method, knob)] = (method, knob, e_runs, kh_runs)
             docs[_label(method, knob)] = d

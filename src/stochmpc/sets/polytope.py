@@ -70,14 +70,19 @@ class Polytope:
     def support(self, d) -> float:
         """h_P(d) = max_{x in P} d' x (``inf`` if unbounded, ``-inf`` if empty)."""
         d = as_vector("d", d, self.dim)
-        res = linprog(-d, A_ub=self.H, b_ub=self.h, bounds=[(None, None)] * self.dim, method="highs")
+        # h_P(s d) = s h_P(d): the LP in the unit direction (HiGHS reads a cost vector of norm 1e-8, e.g. a row
+        # of H Phi^k deep in Gilbert and Tan's iteration over an unbounded set, as no cost and fails)
+        scale = float(np.abs(d).max(initial=0.0))
+        if scale == 0.0:
+            return -np.inf if self.is_empty() else 0.0
+        res = linprog(-d / scale, A_ub=self.H, b_ub=self.h, bounds=[(None, None)] * self.dim, method="highs")
         if res.status == 2:
             return -np.inf
         if res.status == 3:
             return np.inf
         if res.status != 0:
             raise RuntimeError(f"support LP failed: {res.message}")
-        return float(-res.fun)
+        return float(-res.fun) * scale
 
     def is_empty(self) -> bool:
         """True when no x satisfies H x <= h."""
