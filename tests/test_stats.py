@@ -101,3 +101,29 @@ def test_held_at_bound_psmpc_exceeds_p_where_ifsmpc_holds():
     # the cause, measured: the runs decided by S2 violate far more often than those decided by S1
     by = ps["worst_step"]["by_strategy"]
     assert by["predict"]["ci95"][0] > ps["p"] > by["reset"]["rate"] - 0.02
+
+
+def test_the_report_lists_every_row_whose_worst_step_is_above_p(tmp_path):
+    from stochmpc.experiments.audit import exceedances, ordered
+    from stochmpc.experiments.report import write_markdown
+
+    def doc(method, rate, holds, by=None):
+        w = {"step": 3, "rate": rate, "ci95": [rate - 0.05, rate + 0.05], "lower_simultaneous": rate - 0.08}
+        if by:
+            w["by_strategy"] = by
+        return {"case": "c", "method": method, "runs": 500,
+                "constraints": [{"name": "x <= 1", "p": 0.1, "violation_rate": 0.05, "worst_step": w, "holds": holds},
+                                {"name": "u <= 1", "p": 0.1, "violation_rate": 0.01,
+                                 "worst_step": {"step": 0, "rate": 0.1, "ci95": [0.08, 0.12]}, "holds": True}]}
+
+    split = {"reset": {"runs": 300, "rate": 0.05, "ci95": [0.03, 0.08]},
+             "predict": {"runs": 200, "rate": 0.3, "ci95": [0.24, 0.37]}}
+    found = ordered(exceedances("e", [doc("ifsmpc", 0.12, True), doc("psmpc-fixed", 0.2, False, split),
+                                      doc("nominal", 0.5, False)]))
+    assert [x["method"] for x in found] == ["psmpc-fixed", "nominal", "ifsmpc"]    # a rate equal to p is no row
+    assert found[0]["cause"].startswith("S1/S2 selection") and "0.300 of the 200 runs decided by S2" in found[0]["cause"]
+    assert found[1]["cause"].startswith("certainty-equivalent")
+    assert found[2]["cause"].startswith("within sampling error")
+    write_markdown({"experiments": [], "exceedances": found}, tmp_path / "r.md", "header")
+    text = (tmp_path / "r.md").read_text()
+    assert "## Steps above p" in text and "3 rows, 2 of them with holds = false." in text

@@ -9,7 +9,7 @@ from pathlib import Path
 from .._checks import InputError
 from ..cases.runner import collecting_documents
 from . import building, chapter2, chapter3, chapter4, chapter5, chapter6, chapter7, chapter8, closed_loop, performance
-from .audit import exceedances
+from .audit import exceedances, ordered
 from .base import Context
 from .report import write_results
 
@@ -33,6 +33,7 @@ def reproduce(ids=None, *, quick: bool = False, out="out", workers=None, executo
         with collecting_documents() as documents:
             results["experiments"].append(EXPERIMENTS[i](ctx))
         results["exceedances"] += exceedances(i, documents)
+    results["exceedances"] = ordered(results["exceedances"])
     header = (f"{'Quick' if quick else 'Full'} reproduction of {len(ids)} experiment(s) in "
               f"{time.perf_counter() - started:.0f} s on {platform.machine()} / Python {platform.python_version()}. "
               "'thesis' is the value printed in the thesis (— where it gives a figure only).")

@@ -12,8 +12,17 @@ SELECTION = ("S1/S2 selection: the initialisation is chosen after the noise is s
              "condition on that choice (as measured in chance-closed-loop)")
 
 
+# methods whose design makes no per-step promise of violation probability p
+NO_PER_STEP_PROMISE = {
+    "nominal": "certainty-equivalent MPC: the rows hold for the nominal prediction only, with no tightening",
+    "avsmpc": "av-SMPC bounds the time-average of the violations (§4.1.2), not the probability at each step",
+}
+
+
 def _cause(row: dict, method: str) -> str:
     """What the document itself shows about why the worst step exceeds p."""
+    if method in NO_PER_STEP_PROMISE:
+        return NO_PER_STEP_PROMISE[method]
     w = row["worst_step"]
     by = w.get("by_strategy")
     if by and by["predict"]["runs"] and by["reset"]["runs"]:
@@ -43,3 +52,8 @@ def exceedances(experiment_id: str, documents: list[dict]) -> list[dict]:
                         "rate": w["rate"], "ci95": w["ci95"], "holds": row.get("holds"),
                         "pooled_rate": row["violation_rate"], "cause": _cause(row, doc["method"])})
     return out
+
+
+def ordered(entries: list[dict]) -> list[dict]:
+    """Significant exceedances (``holds`` false) first, then the rest; the experiments' order within each."""
+    return sorted(entries, key=lambda x: x["holds"] is not False)

@@ -21,9 +21,16 @@ def _keys(r: dict) -> str:
     return ", ".join(f"{k}={_fmt(v)}" for k, v in r.items() if k not in skip)
 
 
-EXCEEDANCE_INTRO = ("Every constraint row of every campaign above whose worst step's violation frequency over runs "
+EXCEEDANCE_INTRO = ("Every constraint row of every campaign below whose worst step's violation frequency over runs "
                     "lies above its p (a chance constraint bounds each step). 'holds' is false when even the step's "
-                    "simultaneous 95 % lower bound (Bonferroni over the counted steps) lies above p.")
+                    "simultaneous 95 % lower bound (Bonferroni over the counted steps) lies above p: those rows come "
+                    "first. With few runs (a quick reproduction) a rate above p is often within sampling error; the "
+                    "'runs' column says how much evidence a row carries.")
+
+
+def _exceedance_summary(entries: list[dict]) -> str:
+    significant = sum(x["holds"] is False for x in entries)
+    return f"{len(entries)} rows, {significant} of them with holds = false."
 
 
 def _exceedance_cells(x: dict) -> list[str]:
@@ -38,7 +45,7 @@ EXCEEDANCE_HEAD = ["experiment", "case", "method", "constraint", "p", "step", "r
 def write_markdown(results: dict, path: Path, header: str) -> None:
     out = [f"# stochmpc reproduction report\n\n{header}\n"]
     if results.get("exceedances"):
-        out.append(f"## Steps above p\n\n{EXCEEDANCE_INTRO}\n")
+        out.append(f"## Steps above p\n\n{EXCEEDANCE_INTRO} {_exceedance_summary(results['exceedances'])}\n")
         out.append("| " + " | ".join(EXCEEDANCE_HEAD) + " |\n|" + "---|" * len(EXCEEDANCE_HEAD))
         out += ["| " + " | ".join(_exceedance_cells(x)) + " |" for x in results["exceedances"]]
         out.append("")
@@ -63,7 +70,8 @@ def write_html(results: dict, path: Path, header: str) -> None:
              "td,th{border:1px solid #ccc;padding:3px 6px;font-size:13px}img{max-width:100%}</style></head><body>",
              f"<h1>stochmpc reproduction report</h1><p>{html.escape(header)}</p>"]
     if results.get("exceedances"):
-        parts.append(f"<h2>Steps above p</h2><p>{html.escape(EXCEEDANCE_INTRO)}</p><table><tr>"
+        parts.append(f"<h2>Steps above p</h2><p>{html.escape(EXCEEDANCE_INTRO)} "
+                     f"{_exceedance_summary(results['exceedances'])}</p><table><tr>"
                      + "".join(f"<th>{h}</th>" for h in EXCEEDANCE_HEAD) + "</tr>")
         for x in results["exceedances"]:
             parts.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in _exceedance_cells(x)) + "</tr>")
