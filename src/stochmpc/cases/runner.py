@@ -261,7 +261,7 @@ def tracking_fields(case: Case, result: MonteCarloResult, design, design_s: floa
     out = {"agents": names}
     pairs = net.collision_pairs
     if pairs:
-        from ..sim.montecarlo import counted_from
+        from ..sim.closed_loop import counted_from
         from ..sim.stats import step_statistics
 
         rows = []
@@ -318,7 +318,7 @@ def fleet_fields(result: MonteCarloResult, design, design_s: float) -> dict:
     names = list(sc.names)
     rows = []
 
-    from ..sim.montecarlo import counted_from
+    from ..sim.closed_loop import counted_from
     from ..sim.stats import step_statistics
 
     first_of = counted_from(sc)

@@ -71,13 +71,18 @@ class RunRecord:
     messages: int = 0                            # networks: messages routed
     message_floats: int = 0                      # networks: numbers they carried
     excess: np.ndarray | None = None             # (n_constraints,): sum over counted steps of max(0, a'v - b_t)
-    violated: np.ndarray | None = None           # (n_constraints,): counted steps with the row violated
     saturated: np.ndarray | None = None          # (m,): steps at which the plant got the input clipped to its limits
     strategy_steps: np.ndarray | None = None     # (steps,) int8: STRATEGY_CODES of the initialisation used at t
 
 
 # per-step initialisation of the p-SMPC family: S1 (restart from the measurement) and S2 (the previous plan)
 STRATEGY_CODES = {"reset": 1, "predict": 2}
+
+
+def counted_from(scenario) -> np.ndarray:
+    """First counted step of every constraint: 0 for input rows, ``constraints_from`` for the others."""
+    first = getattr(scenario, "constraints_from", 0)
+    return np.array([0 if c.kind == "input" else first for c in scenario.constraints], dtype=int)
 
 
 def noise_sequence(noise: NoiseModel, seed: np.random.SeedSequence, steps: int) -> np.ndarray:
@@ -162,13 +167,11 @@ def simulate(scenario: Scenario, seed: np.random.SeedSequence, keep_trajectory: 
                      for i, c in enumerate(sc.constraints)]).reshape(len(sc.constraints), sc.steps)
     viol = over > VIOLATION_TOL * np.maximum(1.0, np.abs([c.b for c in sc.constraints]))[:, None]
     # how far the violations went (e.g. kelvin-steps below a comfort bound), from the first counted step
-    first = np.array([0 if c.kind == "input" else sc.constraints_from for c in sc.constraints], dtype=int)
-    counted = np.arange(sc.steps)[None, :] >= first[:, None]
+    counted = np.arange(sc.steps)[None, :] >= counted_from(sc)[:, None]
     excess = np.where(counted, np.maximum(over, 0.0), 0.0).sum(axis=1)
-    violated = (viol & counted).sum(axis=1)
     cost = float(np.einsum("ti,ij,tj->", x[:-1], sc.Q, x[:-1]) + np.einsum("ti,ij,tj->", u, sc.R, u))
     half = sc.steps // 2
     mss = float(np.mean(np.sum(x[half:sc.steps] ** 2, axis=1))) if sc.steps else float("nan")
     return RunRecord(viol, counts, times, cost, float(np.abs(u).sum()), mss,
-                     x if keep_trajectory else None, u if keep_trajectory else None, excess=excess, violated=violated,
+                     x if keep_trajectory else None, u if keep_trajectory else None, excess=excess,
                      saturated=saturated, strategy_steps=strategy_steps if strategy_steps.any() else None)

@@ -70,25 +70,3 @@ def path_min_distance(c0: np.ndarray, c1: np.ndarray, c2: np.ndarray, tau: float
                         np.clip(np.nan_to_num(roots, nan=0.0), 0.0, tau)], axis=1)       # (P, 5) candidates
     d = c0[:, None, :] + c1[:, None, :] * s[..., None] + c2[:, None, :] * s[..., None] ** 2
     return np.sqrt(np.min(np.einsum("psk,psk->ps", d, d), axis=1)).reshape(shape)
-
-
-def zoh_pair_gaps(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, tau: float, pairs_i: np.ndarray,
-                  pairs_j: np.ndarray, radii_sum: np.ndarray) -> np.ndarray:
-    """Smallest centre distance minus the radii sum of every pair over one held-acceleration interval.
-
-    ``pos``, ``vel``, ``acc``: (M, 2) at the interval's start; the pairs index the robots.
-    """
-    c0 = pos[pairs_i] - pos[pairs_j]
-    c1 = vel[pairs_i] - vel[pairs_j]
-    c2 = 0.5 * (acc[pairs_i] - acc[pairs_j])
-    return path_min_distance(c0, c1, c2, tau) - radii_sum
-
-
-def zoh_obstacle_gaps(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, tau: float, centres: np.ndarray,
-                      radii_sum: np.ndarray) -> np.ndarray:
-    """(M, H) smallest distance to every obstacle centre minus the radii sum over one interval."""
-    M, H = pos.shape[0], centres.shape[0]
-    c0 = pos[:, None, :] - centres[None, :, :]
-    c1 = np.broadcast_to(vel[:, None, :], (M, H, 2))
-    c2 = np.broadcast_to(0.5 * acc[:, None, :], (M, H, 2))
-    return path_min_distance(c0, c1, c2, tau) - radii_sum

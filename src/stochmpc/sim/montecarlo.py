@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .._checks import as_int
-from .closed_loop import RunRecord, Scenario
+from .closed_loop import RunRecord, Scenario, counted_from
 from .stats import POOLED_CI_METHOD, clopper_pearson, clustered_interval, step_statistics
 
 TARGET_BATCH_S = 0.25           # local worker processes
@@ -93,12 +93,6 @@ def strategy_tallies(V: np.ndarray, S: np.ndarray, kinds: list[str], agents: lis
         out[s, 0] = chosen.sum(axis=0)
         out[s, 1] = (chosen & V).sum(axis=0)
     return out
-
-
-def counted_from(scenario) -> np.ndarray:
-    """First counted step of every constraint: 0 for input rows, ``constraints_from`` for the others."""
-    first = getattr(scenario, "constraints_from", 0)
-    return np.array([0 if c.kind == "input" else first for c in scenario.constraints], dtype=int)
 
 
 def _summarise(indices, records: list[RunRecord], keep: list[bool], joint_rows: np.ndarray,
