@@ -31,6 +31,7 @@ class SDPCCouplingAgent(SDPCAgent):
     """
 
     SCREENS_FAR_OTHERS = False        # its coupling rows come from its own _rows
+    CERTIFIES_GUESSES = False         # nor are they laid out as SDPCAgent's (other, k) rows the guesses map
 
     def _build_offline(self) -> None:
         super()._build_offline()

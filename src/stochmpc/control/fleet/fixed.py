@@ -15,7 +15,8 @@ radius. Per step agent i
 
 With the gain fixed, the variances X_{t+k} = F^k X_t F^k' + X_k^0 are affine in X_t, so every tightening and
 the whole of J_v are affine maps of the packed X_t, built once. On a solver failure of both the shifted plan
-(the recursive-feasibility candidate) is applied and counted.
+(the recursive-feasibility candidate) is applied and counted. A QP is first tried on the active set of the robot's
+own last solve (shifted by a step), certified by its KKT conditions, before DAQP (see ``SDPCAgent._solve``).
 """
 
 from __future__ import annotations
@@ -29,12 +30,28 @@ from ..base import InfeasibleStart, RemoteStep, SetpointSchedule, StepInfo, acce
 from ..distributed import Message, Numbers
 from ..qp import prediction_matrices
 from .common import BROADCAST, ROW_MARGIN, ROW_TOL, Plan, _check_swirl, _features, _pack, _tri_index
-from .kernels import far_room, moves_within, other_rows, relaxed_optimum
+from .kernels import (
+    broadcast_vector,
+    candidate_terms,
+    far_room,
+    far_summary,
+    guess_rows,
+    kkt_search,
+    moves_within,
+    other_rows,
+    shift_active,
+    solution_rows,
+)
 
 EQUALITY = 5          # DAQP sense: active and immutable (an equality row)
 FAR_MOVE = 0.5        # an other counts as far when a plan may move this much before any of its rows can bind
 FAR_PAUSE = 5         # steps without that test after it failed (in a crowd it costs and never decides)
 FAR_SLACK = 1e-6      # what the bound keeps back, so that the rows' residuals computed in floating point stay <= 0
+KKT_FEAS = 1e-9       # a guessed active set is certified when every row holds to this (m) ...
+KKT_DUAL = 1e-10      # ... and every multiplier of an inequality row is >= -KKT_DUAL
+KKT_TRIES = 12        # corrections of a guessed active set before DAQP is asked
+KKT_SLACK = 1e-9      # a certified set is taken only if every inactive row is slack by this (x its norm) ...
+KKT_SURE = 1e-5       # ... and every active multiplier is above this: DAQP (primal tolerance 1e-6) stops there too
 _UNDECIDED = object()  # _best on the fixed rows alone could not decide: build every row
 
 
@@ -67,6 +84,7 @@ class SDPCAgent(RemoteStep):
     measures = "state"
     KEEPS_AVOIDANCE_ROWS = False      # the optimised variant reads them in position space
     SCREENS_FAR_OTHERS = True         # decide without the rows of others too far to bind (see _split_far)
+    CERTIFIES_GUESSES = True          # try the last active sets before DAQP, certified by KKT (see _solve)
 
     def __init__(self, design: SDPCAgentDesign, start, setpoints, memory: int | None = None,
                  stale_share: float = 0.0, swirl: float = 0.0, swirl_radius: float = 10.0):
@@ -230,7 +248,6 @@ class SDPCAgent(RemoteStep):
             ts.append(self._st_s)
             tf.append(self._st_f)
         self._tight_q, self._tight_s, self._tight_f = np.vstack(tq), np.concatenate(ts), np.concatenate(tf)
-        self._tight_s1 = np.sqrt(np.maximum(self._tight_s, 0.0)) * self._tight_f     # the same at X_t = 0 (S1)
         fixed_G.append(self._term_G)
         fixed_G0.append(np.zeros((self._term_G.shape[0], n)))
         fixed_b.append(self._term_b)
@@ -294,6 +311,22 @@ class SDPCAgent(RemoteStep):
             self._msg_c[-1] = d.radius
         self._sense = {}
         self._lower = {}
+        # the fixed rows' indices one step later (see _solve): an input or state row at k is the one at k - 1 (none
+        # at k = 0), a terminal row stays; the equality rows are not guessed (always active)
+        ns, nr = len(d.input_rows), len(d.state_rows)
+        nf = self._fixed_G.shape[0]
+        shift = np.full(n + nf, -1, dtype=np.intp)
+        for r in range(n, n + nf):
+            i = r - n
+            if i < N * ns:
+                shift[r] = r - ns if i >= ns else -1
+            elif i < N * (ns + nr):
+                shift[r] = r - nr if i - N * ns >= nr else -1
+            else:
+                shift[r] = r
+        self._fixed_shift = shift
+        self._r_fixed_offline = n + nf
+        self._no_keys = np.zeros(0, dtype=np.intp)
 
     def _offline_relaxed_optimum(self) -> None:
         """The problem with the equality (8.39) only, in closed form, as linear maps of (x_bar_t, goal)."""
@@ -318,7 +351,6 @@ class SDPCAgent(RemoteStep):
         self._W_g = np.vstack([self._Lg, self._R @ self._Lg, self._RiT @ self._Fg, P @ self._Lg,
                                self._fixed_G @ self._Lg])
         self._w_slices = (3 * nth, 3 * nth + p * N, 3 * nth + p * N + self._nf)
-        self._no_tight = np.zeros(0)
 
 
     # ------------------------------------------------------------------ state
@@ -332,9 +364,18 @@ class SDPCAgent(RemoteStep):
         self._own = Plan(z0.copy(), np.tile(z0, (N + 1, 1)), zvar.copy(), d.radius, -1)
         self._heard = {}
         self._stacked = None
+        self._views_of = None         # the stacked plans whose views _plan_views holds
         self._sign_for = None
         self._own_msg = None          # (the plan, its broadcast vector) once a step has planned
         self._near_until = 0          # the first step at which the far test is tried again
+        self._okeys = self._no_keys              # the others' keys (obstacle h: h; robot j: obstacles + j)
+        self._row_keys = self._no_keys           # the others' keys of the rows built last (see _solve)
+        self._build_id = 0                       # counts row builds: a solve's active rows are valid on its build
+        self._solved = []                        # this step's solves: (theta, active rows, row keys)
+        self._last_act = None                    # (build, active rows) of the last solve
+        self._next_fixed = np.zeros(self._r_fixed_offline, dtype=np.bool_)
+        self._next_other = np.zeros((0, self.design.N + 1), dtype=np.bool_)
+        self._has_guess = False                  # the last step's applied plan had an active row
         self._cap = -1
         self._allocate(len(d.obstacle_radii) + 1)
         self.counts = {"reset": 0, "predict": 0, "fallback": 0, "infeasible": 0}
@@ -416,15 +457,16 @@ class SDPCAgent(RemoteStep):
         self._read(inbox)
         goal = self.aim(x)
         info = StepInfo()
+        self._solved = []
         candidates = self._candidates(x)
         at_goal = self._goal_terms(goal)          # the goal's share of theta*, f and the cost: once per step
         best = _UNDECIDED
         if self.SCREENS_FAR_OTHERS and self.t >= self._near_until and (self._heard or self._o_count):
-            split = self._split_far()
-            if split is not None and split[4].any():    # decided without the far others' rows, or undecided
-                far = split[4]
-                rows = self._fixed_rows() if far.all() else self._rows_from(self._others(), ~far)
-                best = self._best(rows, candidates, goal, at_goal, self._far_bounds(split))
+            split = self._far_split()
+            if split is not None and split[5]:        # decided without the far others' rows, or undecided
+                own_pos, zt, _, _, far, nfar, move2, move_z2 = split
+                rows = self._fixed_rows() if nfar == len(far) else self._rows_from(self._others(), ~far)
+                best = self._best(rows, candidates, goal, at_goal, (own_pos, zt, move2, move_z2))
             if best is _UNDECIDED:                 # in a crowd: every row for the next few steps too
                 self._near_until = self.t + FAR_PAUSE
         if best is _UNDECIDED:
@@ -441,6 +483,7 @@ class SDPCAgent(RemoteStep):
             best = ("predict", float("nan"), theta, x0, self._next_packed(Xp))
             info.fallback = info.infeasible = True
         name, cost, theta, x0, Xt = best
+        self._remember_active(theta)
         info.strategy, info.cost = name, cost
         self.info = info
         self.counts[name] += 1
@@ -451,6 +494,22 @@ class SDPCAgent(RemoteStep):
         out = self._broadcast(self.t)
         self.t += 1
         return d.K @ x + theta[:d.m], out                                    # (8.49): u_bar + K (x - x_bar)
+
+    def _remember_active(self, theta) -> None:
+        """The active rows of the plan applied (``theta``, when a QP gave it), shifted to the rows of the next step:
+        the second guess of :meth:`_solve`."""
+        self._has_guess = False
+        for th, rows, keys in self._solved:
+            if th is theta:
+                if len(rows) > self.design.n:
+                    top = int(keys.max()) + 1 if len(keys) else 0
+                    if top > self._next_other.shape[0]:
+                        self._next_other = np.zeros((top, self.design.N + 1), dtype=np.bool_)
+                    shift_active(rows[self.design.n:], len(rows) - self.design.n, keys, self._r_fixed, self.design.N,
+                                 self._fixed_shift, self._next_fixed, self._next_other)
+                    self._has_guess = True
+                break
+        self._solved = []
 
     def _candidates(self, x: np.ndarray) -> list:
         """This step's initialisations (name, x_bar_t, pack X_t): S1 (x_bar_t = x_t, X_t = 0) and, once a plan
@@ -468,36 +527,40 @@ class SDPCAgent(RemoteStep):
     def _best(self, rows, candidates, goal, at_goal, far=None):
         """The cheapest admissible initialisation of (8.48) on ``rows``: (name, cost, theta, x_bar_t, X_t) or None.
 
-        With ``far`` (see :meth:`_far_bounds`) ``rows`` leave the far others out; a candidate is then decided only
+        With ``far`` (see :meth:`_within`) ``rows`` leave the far others out; a candidate is then decided only
         when its optimum on these rows (the relaxed one, or the QP's) stays within the far others' bounds, and
         ``_UNDECIDED`` is returned as soon as one does not (the caller then builds every row): the decision is
         the one the full rows give.
         """
         d = self.design
         G, b0, G0, tight_q, tight_s, tight_f, first_a, first_b = rows
-        ne, nt, nf = d.n, tight_q.shape[0], self._nf
+        ne, nf, nth = d.n, self._nf, self._nth
         others = G.shape[0] > ne + nf                 # rows of others after the fixed ones (b0, G0 on x_bar_t)
         best = None
-        threshold = first_b - (ROW_TOL + 1e-9 * float(abs(first_b).max())) if first_b.size else None
+        o = self._w_slices
+        extra = at_goal[2] + self._c0
         for name, x0, Xt in candidates:
-            # the k = 0 coupling rows hold x_bar_t alone: conditions on the initialisation, not QP rows
-            if threshold is not None and (first_a @ x0 < threshold).any():
+            # one compiled pass: the k = 0 coupling rows (conditions on x_bar_t alone, not QP rows), the
+            # tightenings, the relaxed optimum (terminal equality (8.39) only) and the rows' right-hand sides
+            T = np.empty(self._W_x.shape[0])
+            tight = np.empty(tight_q.shape[0])
+            b = np.empty(G.shape[0])
+            ok, value, worst, jx, worst_o = candidate_terms(
+                self._W_x, at_goal[0], x0, self._Yx, self._lam, Xt, nth, self._fixed_b, tight_q, tight_s, tight_f,
+                o[1], T, first_a, first_b, ROW_TOL, G, G0, b0, ne, nf, tight, b)
+            if not ok:
                 continue
-            tight = (self._tight_s1 if Xt is self._zero_tri and tight_s is self._tight_s
-                     else np.sqrt(np.maximum(tight_q @ Xt + tight_s, 0.0)) * tight_f) if nt else None
-            theta, phi, bound, ft, jx, fixed_ok, pos = self._equality_optimum(x0, Xt, tight, at_goal)
+            bound = value + extra              # J_m + J_v of the relaxation: a lower bound of the QP's
             if best is not None and bound >= best[1]:
                 continue                       # not even its relaxation beats the candidate already found
-            admissible = fixed_ok and (not others or (G[ne + nf:] @ phi + G0[ne + nf:] @ x0 - b0[ne + nf:]).max() <= 0)
-            if admissible and (far is None or self._within(far, theta, pos)):
+            theta = T[:nth]
+            admissible = worst <= 0 and (not others or worst_o <= 0)
+            if admissible and (far is None or self._within(far, theta, T[o[0]:o[1]])):
                 sol = (theta, bound)           # the relaxation's optimum is admissible: it is the optimum
             elif far is not None and admissible:
                 return _UNDECIDED              # it moves too far for the bounds: the others' rows may bind
             else:
-                b = b0 - G0 @ x0
-                if nt:
-                    b[ne:ne + nt] -= tight
-                sol = self._solve(G, b, x0, Xt, goal, ft, jx + at_goal[2])
+                sol = self._solve(G, b, x0, Xt, goal, T[2 * nth:3 * nth], jx + at_goal[2])
                 # on the fixed rows alone (far): the optimum of the relaxation decides when it stays within every
                 # other's bound, since it then satisfies their rows too; no solution here is none there either
                 if far is not None and sol is not None and not self._within(far, sol[0], self._positions(sol[0], x0)):
@@ -520,6 +583,13 @@ class SDPCAgent(RemoteStep):
         Returns (own positions k = 0..N-1 of the previous plan, its z~, the moves (o, N), the moves of z~ (o,),
         far (o,)).
         """
+        split = self._far_split()
+        return None if split is None else split[:5]
+
+    def _far_split(self):
+        """:meth:`_split_far` and, in the same pass, the bounds of the far others within which a plan satisfies all
+        their rows (the smallest move over them per k and of z~): (own positions, z~, moves, moves of z~, far,
+        how many are far, the far others' squared moves per k, their squared move of z~), or None."""
         d = self.design
         N = d.N
         nb = len(self._heard)
@@ -538,23 +608,18 @@ class SDPCAgent(RemoteStep):
                      self._o_dist[:no], self._o_f[:no], self._o_share[:no], self._o_zbar_max[:no], self._cos_face,
                      keep, move[:no], move_z[:no])
         if nb:
-            V = self._heard_plans(nb)
-            L2 = 2 + 2 * (N + 1)
-            far_room(own_pos, own_var, zt, V[:, 2:L2].reshape(nb, N + 1, 2)[:, 1:],
-                     V[:, L2:-1].reshape(nb, N + 1, 3)[:, 1:], V[:, :2], d.radius + V[:, -1], self._o_f[no:o],
-                     self._half[:nb], self._o_zbar_max[no:o], self._cos_face, keep, move[no:], move_z[no:])
-        far = (move.min(axis=1) >= FAR_MOVE) & (move_z >= FAR_MOVE)
-        return own_pos, zt, move, move_z, far
-
-    def _far_bounds(self, split):
-        """The bounds of the far others of ``split`` (see :meth:`_split_far`) within which a plan satisfies all their
-        rows: (own positions k = 0..N-1, z~, squared moves per k, squared move of z~)."""
-        own_pos, zt, move, move_z, far = split
-        return own_pos, zt, np.square(move[far].min(axis=0)), float(move_z[far].min()) ** 2
+            centres, var_o, tilde, dist = self._plan_views(self._heard_plans(nb))
+            far_room(own_pos, own_var, zt, centres, var_o, tilde, dist, self._o_f[no:o], self._half[:nb],
+                     self._o_zbar_max[no:o], self._cos_face, keep, move[no:], move_z[no:])
+        far = np.empty(o, dtype=np.bool_)
+        move2 = np.empty(N)
+        nfar, move_z2 = far_summary(move, move_z, FAR_MOVE, far, move2)
+        return own_pos, zt, move, move_z, far, nfar, move2, move_z2
 
     def _within(self, far, theta, pos) -> bool:
-        """True when the plan (theta; its mean positions ``pos``, k = 0..N-1 stacked) moves less than the bounds of
-        :meth:`_far_bounds`."""
+        """True when the plan (theta; its mean positions ``pos``, k = 0..N-1 stacked) moves less than the far
+        others' bounds ``far`` = (own positions k = 0..N-1, z~, squared moves per k, squared move of z~) within
+        which a plan satisfies all their rows (see :meth:`_far_split`)."""
         own_pos, zt, move2, move_z2 = far
         return moves_within(pos, own_pos, theta[self._nv:], zt, move2, move_z2)
 
@@ -566,7 +631,8 @@ class SDPCAgent(RemoteStep):
     def _record(self, theta, x0, Xt) -> None:
         """The plan this step broadcasts: z~, the mean positions and the output variances over t..t+N."""
         d = self.design
-        vec = self._msg_th @ theta + self._msg_x @ x0 + self._msg_q @ Xt + self._msg_c
+        vec = np.empty(self._msg_c.shape[0])
+        broadcast_vector(self._msg_th, theta, self._msg_x, x0, self._msg_q, Xt, self._msg_c, vec)
         L1 = 2 + 2 * (d.N + 1)
         self._own = Plan(vec[:2], vec[2:L1].reshape(d.N + 1, 2), vec[L1:-1].reshape(d.N + 1, 3), d.radius, self.t)
         self._own_msg = (self._own, vec)
@@ -590,6 +656,8 @@ class SDPCAgent(RemoteStep):
         """The rows no other robot or obstacle enters (and no k = 0 conditions)."""
         self._avoid = None
         r = self._r_fixed
+        self._row_keys = self._no_keys
+        self._build_id += 1
         return (self._Gb[:r], self._bb[:r], self._G0b[:r], self._tight_q, self._tight_s, self._tight_f,
                 np.zeros((0, self.design.n)), np.zeros(0))
 
@@ -611,6 +679,12 @@ class SDPCAgent(RemoteStep):
         centres, var_o, tilde = self._o_centres[:o], self._o_var[:o], self._o_tilde[:o]
         sign, dist, f, share, zbar_f = (self._o_sign[:o], self._o_dist[:o], self._o_f[:o], self._o_share[:o],
                                         self._o_zbar_f[:o])
+        if nb and not no and self._all_fresh:
+            # robots only, every plan from last step (entries 1..N): the plans' own views, no copies
+            centres, var_o, tilde, dist = self._plan_views(self._heard_plans(nb))
+            self._orient()
+            return (own_pos, own_var, zt, o, centres, var_o, tilde, self._sign_cache, dist, f, self._half[:nb],
+                    zbar_f, self._flip_cache)
         if nb:
             # every neighbour's plan at once: values (nb, L), windows shifted by each plan's age
             V = self._heard_plans(nb)
@@ -630,15 +704,37 @@ class SDPCAgent(RemoteStep):
                 # two halves of (8.38) no longer add up, so we take none of the slack until we hear it again
                 share[no:] = np.where(sent == last, 0.5, self.stale_share)
             tilde[no:] = V[:, :2]
-            keys = tuple(self._heard)
-            if keys != self._sign_for:                # the lower index orients a pair's faces: cached per set
-                self._sign_cache = np.array([1.0 if self.index < j else -1.0 for j in keys])
-                self._flip_cache = np.where(self._sign_cache < 0, d.faces.shape[0], 0).astype(np.intp)
-                self._sign_for = keys
+            self._orient()
             sign[no:] = self._sign_cache
             self._o_flip[no:o] = self._flip_cache
             dist[no:] = d.radius + V[:, -1]
+        else:
+            self._okeys = np.arange(no, dtype=np.intp)
         return own_pos, own_var, zt, o, centres, var_o, tilde, sign, dist, f, share, zbar_f, self._o_flip[:o]
+
+    def _orient(self) -> None:
+        """Per neighbour heard: the sign of its pair's faces (the lower index orients them), the signed tables'
+        half, and the others' keys (obstacle h: h; robot j: obstacles + j), cached per set of neighbours."""
+        keys = tuple(self._heard)
+        if keys != self._sign_for:
+            no = len(self.design.obstacle_radii)
+            self._sign_cache = np.array([1.0 if self.index < j else -1.0 for j in keys])
+            self._flip_cache = np.where(self._sign_cache < 0, self.design.faces.shape[0], 0).astype(np.intp)
+            self._keys_cache = np.concatenate([np.arange(no), no + np.array(keys)]).astype(np.intp)
+            self._sign_for = keys
+        self._okeys = self._keys_cache
+
+    def _plan_views(self, V):
+        """Views of the stacked plans ``V`` (nb, L) sent last step, read at t..t+N-1 (entries 1..N): centres
+        (nb, N, 2), variances (nb, N, 3), z~ (nb, 2), and the radius sums (nb,); once per stack."""
+        if self._views_of is not V:
+            N = self.design.N
+            nb = len(V)
+            L2 = 2 + 2 * (N + 1)
+            self._views = (V[:, 2:L2].reshape(nb, N + 1, 2)[:, 1:], V[:, L2:-1].reshape(nb, N + 1, 3)[:, 1:],
+                           V[:, :2], self.design.radius + V[:, -1])
+            self._views_of = V
+        return self._views
 
     def _rows_from(self, others, keep=None):
         """:meth:`_rows` from the others' arrays of :meth:`_others` (only those where ``keep``, when given)."""
@@ -647,8 +743,11 @@ class SDPCAgent(RemoteStep):
         if keep is not None:
             idx = np.flatnonzero(keep)
             o = len(idx)
-            centres, var_o, tilde, sign, dist, f, share, zbar_f, flip = (
-                a[idx] for a in (centres, var_o, tilde, sign, dist, f, share, zbar_f, flip))
+            self._row_keys = self._okeys[idx]
+        else:
+            idx = self._all_idx[:o]
+            self._row_keys = self._okeys[:o]
+        self._build_id += 1
         r0 = self._r_fixed
         # (8.30)-(8.32), (8.36)-(8.38) along the horizon and (8.42)-(8.47) on z~, compiled (see .kernels)
         best, bvals, az, bz = self._best_face[:o], self._bvals[:o], self._az[:o], self._bz[:o]
@@ -656,10 +755,10 @@ class SDPCAgent(RemoteStep):
         r2 = other_rows(own_pos, own_var, zt, centres, var_o, tilde, sign, dist, f, share, zbar_f, flip, H,
                         self._face_G_signed, self._face_G0_signed, self._faces_signed_w_neg, self._faces_signed,
                         ROW_MARGIN, self._Gb, self._G0b, self._bb, r0, self._nv, first_a, first_b, best, bvals,
-                        self._best_z[:o], az, bz)
+                        self._best_z[:o], az, bz, idx)
         # the same rows in position space, a' z_bar_k >= b (k = 1..N-1) and a' z~ >= b, for the optimised variant
         if self.KEEPS_AVOIDANCE_ROWS:
-            self._avoid = (sign[:, None, None] * H[best], bvals.copy(), az.copy(), bz.copy())
+            self._avoid = (sign[idx][:, None, None] * H[best], bvals.copy(), az.copy(), bz.copy())
         return (self._Gb[:r2], self._bb[:r2], self._G0b[:r2], self._tight_q, self._tight_s, self._tight_f,
                 first_a, first_b)
 
@@ -705,36 +804,63 @@ class SDPCAgent(RemoteStep):
         self._best_face, self._bvals = np.zeros((others, N), dtype=np.intp), np.zeros((others, N))
         self._az, self._bz, self._best_z = np.zeros((others, 2)), np.zeros(others), np.zeros(others, dtype=np.intp)
         self._first_a, self._first_b = np.zeros((others, n)), np.zeros(others)
+        self._all_idx = np.arange(others, dtype=np.intp)
 
     def _goal_terms(self, goal):
         """(the set-point's share of every row of the relaxed optimum's map; goal; goal' T goal), the same for
         both initialisations of a step."""
         return self._W_g @ goal, goal, goal @ (self.design.T @ goal)
 
-    def _equality_optimum(self, x0, Xt, tight, at_goal):
-        """The minimiser of (8.48) with the terminal equality (8.39) only, for the initialisation (x_bar_t, X_t)
-        whose input rows lose ``tight``.
-
-        Returns theta, phi = R theta, its value J_m + J_v (a lower bound of the QP's), the QP's linear term in phi,
-        x_bar_t' Y x_bar_t, whether it satisfies the fixed rows, and its mean positions k = 0..N-1, all from one
-        product of the map built once.
-        """
-        nth, o = self._nth, self._w_slices
-        T = np.empty(self._W_x.shape[0])
-        # in phi = R theta: 0.5 theta' H theta + f' theta = 0.5 |phi|^2 + ft' phi
-        value, worst, jx = relaxed_optimum(self._W_x, at_goal[0], x0, self._Yx, self._lam, Xt, nth, self._fixed_b,
-                                           self._no_tight if tight is None else tight, o[1], T)
-        bound = value + (at_goal[2] + self._c0)
-        return T[:nth], T[nth:2 * nth], bound, T[2 * nth:3 * nth], jx, worst <= 0, T[o[0]:o[1]]
-
     def _solve(self, G, b, x0, Xt, goal, ft=None, constant=None):
         """The QP (8.48) for one initialisation: (theta, J_m + J_v) or None when it has no solution.
 
         ``G`` starts with the n rows of the terminal equality (8.39); their right-hand side in ``b`` is exact. Its
         rows are those of phi = R theta (whitened). ``ft`` (the linear term in phi) and ``constant``
-        (x_bar_t' Y x_bar_t + goal' T goal), when the caller has them, save the products."""
+        (x_bar_t' Y x_bar_t + goal' T goal), when the caller has them, save the products.
+
+        Before DAQP (``CERTIFIES_GUESSES``), an active set is guessed from this robot's own earlier solves: the
+        active rows of this step's previous solve on the same rows (S1's for S2), else those of the plan applied
+        last step shifted by one step (a row of an other, an input or state row at k becomes the one at k - 1; the
+        terminal rows stay), else the equality rows alone. :func:`.kernels.kkt_search` corrects the guess a few
+        times (``KKT_TRIES``) and returns a set only when the KKT conditions certify its point (every row within
+        ``KKT_FEAS``, the inequality rows' multipliers >= -``KKT_DUAL``): the Hessian being the identity, it is
+        then the QP's unique optimum. It is taken only when no row is ambiguous at DAQP's primal tolerance
+        (1e-6): every active row, dropped, would be violated by more than ``KKT_SURE`` (x its norm), and every
+        inactive row is slack by ``KKT_SLACK``. DAQP stops once every row holds to 1e-6, so where a row binds only
+        that weakly it may stop without it, 1e-6 away; those problems go to DAQP, and the plans are DAQP's to
+        round-off either way (tests/test_fleet_speed.py).
+        """
         d = self.design
         neq = d.n
+        if ft is None:
+            ft = self._RiT @ (self._Fx @ x0 + self._Fg @ goal)
+        # DAQP reads every array as C-contiguous without checking (a column view would be read as its row)
+        ft, G, b = np.ascontiguousarray(ft), np.ascontiguousarray(G), np.ascontiguousarray(b)
+        if constant is None:
+            constant = x0 @ self._Yx @ x0 + goal @ d.T @ goal
+        guessed = self.CERTIFIES_GUESSES and b.size == self._r_fixed + len(self._row_keys) * d.N
+        if guessed:
+            phi = np.empty(self._nth)
+            act = np.empty(b.size + 1, dtype=np.intp)
+            last = self._last_act
+            if last is not None and last[0] == self._build_id:
+                na = len(last[1])
+                act[:na] = last[1]
+            elif self._has_guess:
+                na = guess_rows(self._next_fixed, self._next_other, self._row_keys, self._r_fixed, neq, d.N,
+                                b.size, act)
+                na = na if na else neq
+            else:
+                act[:neq] = np.arange(neq)
+                na = neq
+            na = kkt_search(G, b, ft, act, na, neq, KKT_FEAS, KKT_DUAL, KKT_TRIES, phi, KKT_SLACK, KKT_SURE)
+            if na > 0:
+                rows = act[:na].copy()
+                self._last_act = (self._build_id, rows)
+                theta = self._Ri @ phi
+                self._solved.append((theta, rows, self._row_keys))
+                jm = float(0.5 * phi @ phi + ft @ phi + constant)
+                return theta, jm + float(self._lam @ Xt + self._c0)
         sense = self._sense.get(b.size)
         if sense is None:
             sense = np.zeros(b.size, dtype=np.int32)
@@ -743,21 +869,19 @@ class SDPCAgent(RemoteStep):
             self._lower[b.size] = np.full(b.size, -1e30)
         lower = self._lower[b.size].copy()
         lower[:neq] = b[:neq]
-        if ft is None:
-            ft = self._RiT @ (self._Fx @ x0 + self._Fg @ goal)
-        # DAQP reads every array as C-contiguous without checking (a column view would be read as its row)
-        ft, G, b = np.ascontiguousarray(ft), np.ascontiguousarray(G), np.ascontiguousarray(b)
-        sol, fval, flag, _ = daqp.solve(self._I, ft, G, b, lower, sense)      # in phi = R theta
+        sol, fval, flag, info = daqp.solve(self._I, ft, G, b, lower, sense)      # in phi = R theta
         if flag not in (1, 2):
             return None
         phi = np.asarray(sol)
-        res = G @ phi - b
-        scale = 1e-6 * max(1.0, float(abs(b).max()))
-        if res.max() > scale or abs(res[:neq]).max() > scale:
+        act = np.empty(b.size, dtype=np.intp)
+        ok, na = solution_rows(G, phi, b, neq, info["lam"], act)
+        if not ok:
             return None
         theta = self._Ri @ phi
-        if constant is None:
-            constant = x0 @ self._Yx @ x0 + goal @ d.T @ goal
+        if guessed:
+            rows = act[:na]
+            self._last_act = (self._build_id, rows)
+            self._solved.append((theta, rows, self._row_keys))
         jm = float(fval + constant)
         return theta, jm + float(self._lam @ Xt + self._c0)
 

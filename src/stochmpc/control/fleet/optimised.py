@@ -33,6 +33,7 @@ class SDPCOptimisedAgent(SDPCAgent):
 
     method = "dpsmpc-tracking-optimised"
     KEEPS_AVOIDANCE_ROWS = True
+    CERTIFIES_GUESSES = False         # S2 is an SDP here: no active sets to carry over
 
     def __init__(self, design: SDPCAgentDesign, start, setpoints, memory: int | None = None, max_others: int = 4,
                  swirl: float = 0.0, swirl_radius: float = 10.0):
