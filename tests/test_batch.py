@@ -41,9 +41,10 @@ def _close(a, b, path):
 
 # three cases on which psmpc-fixed is batched: the thesis' academic example (x0 outside the feasible set, so S1
 # is often infeasible and S2 decides), a double integrator, one held at its bound (many active sets) and a
-# mass-spring-damper with hard actuator limits (the plant gets the clipped input; saturated_steps counted)
+# mass-spring-damper with hard actuator limits (the plant gets the clipped input; saturated_steps counted), and
+# four-room, whose loops meet hundreds of regions (each tries its own and the OTHER_SETS most used before a solve)
 CASES = [("academic", 60, None), ("double-integrator", 40, 25), ("held-at-bound", 40, 25),
-         ("mass-spring-damper", 30, 20)]
+         ("mass-spring-damper", 30, 20), ("four-room", 40, 40)]
 
 
 @pytest.mark.parametrize("name,runs,steps", CASES)
@@ -263,18 +264,33 @@ def test_clipped_inputs_are_counted_per_run_as_one_at_a_time():
         assert b.cost == pytest.approx(a.cost, rel=1e-9)
 
 
-@pytest.mark.parametrize("late,together,expected", [(10.0, 0.064, "default"), (10.0, 12.8, 1), (17.0, 0.064, 1)])
-def test_pilot_takes_the_batch_only_where_it_is_faster(late, together, expected):
+@pytest.mark.parametrize("case,method,expected", [("academic", "ifsmpc", "default"), ("four-room", "rismpc", 1)])
+def test_pilot_takes_the_batch_only_where_loops_meet_known_regions(case, method, expected):
     from stochmpc.sim.batch import PILOT_ALONE, default_batch, pilot_batch
 
-    steps = 5
-    _, sc = scenario_for(sm.builtin_case("academic"), "ifsmpc", steps=steps)
-    # the lone runs take 0.8 s (0.1 s each); the batched ones start at 10 s, their deadline at 10 + 64 x 0.1 s, the
-    # clock reads `late` before every step and 10 + together at the end: faster; slower; past the deadline
-    ticks = iter([0.0, 0.8, 10.0] + [late] * steps + [10.0 + together])
-    chosen = pilot_batch(sc, 0, 1000, clock=lambda: next(ticks))
-    assert chosen == (default_batch(sc) if expected == "default" else 1)
-    assert pilot_batch(sc, 0, PILOT_ALONE, clock=None) == 1          # a handful of runs: no pilot, one at a time
+    _, sc = scenario_for(sm.builtin_case(case), method)
+    # academic: a handful of misses in 64 x 20 loop-steps; four-room's rismpc: about two per loop-step
+    chosen = [pilot_batch(sc, 0, 1000) for _ in range(2)]
+    assert chosen == [default_batch(sc) if expected == "default" else 1] * 2       # the same choice every time
+    assert pilot_batch(sc, 0, PILOT_ALONE) == 1          # a handful of runs: no pilot, one at a time
+
+
+def test_pilot_gives_up_once_its_misses_pass_the_rate(monkeypatch):
+    import stochmpc.sim.batch as sb
+
+    _, sc = scenario_for(sm.builtin_case("academic"), "ifsmpc", steps=5)
+    seen = []
+    real = sb._simulate_batch
+
+    def spy(*args, **kwargs):
+        out = real(*args, **kwargs)
+        seen.append(out)
+        return out
+
+    monkeypatch.setattr(sb, "_simulate_batch", spy)
+    assert sb.pilot_batch(sc, 0, 1000) == sb.default_batch(sc) and seen[-1] is not None
+    monkeypatch.setattr(sb, "PILOT_MISS_RATE", 0.0)      # the first step's solve is already one miss too many
+    assert sb.pilot_batch(sc, 0, 1000) == 1 and seen[-1] is None
 
 
 def test_default_batch_document_is_that_of_one_at_a_time():

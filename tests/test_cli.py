@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from stochmpc.cli import main
+from stochmpc.cli import BENCH_PARTS, main
 
 GOOD = """
 name = "my-plant"
@@ -122,6 +122,21 @@ def test_bad_runs_and_workers_are_named(capsys):
     assert capsys.readouterr().err.startswith("error: --runs: must be >= 1")
     assert main(["run", "academic", "--workers", "0", "--quiet"]) == 2
     assert capsys.readouterr().err.startswith("error: --workers: must be >= 1")
+
+
+def test_bench_parts_are_named_sections(capsys):
+    from stochmpc import bench
+
+    assert main(["bench", "--parts", "batch,fleet"]) == 2          # no timing starts: the list is checked first
+    assert capsys.readouterr().err == ("error: --parts: unknown section 'fleet'; one of latency, peers, memory, "
+                                       "throughput, batch, batch-building, scaling, scaling-network, tracking, "
+                                       "fleets, psmpc-of\n")
+    assert main(["bench", "--parts", " , "]) == 2
+    assert capsys.readouterr().err == "error: --parts: names no section\n"
+    # every section the CLI offers is one run_bench knows (its default runs them all)
+    import inspect
+
+    assert inspect.signature(bench.run_bench).parameters["parts"].default == BENCH_PARTS
 
 
 def test_invalid_toml_is_one_line(tmp_path, capsys):

@@ -278,27 +278,37 @@ def throughput_benchmark(workers_list=(1, 2), runs: int = 2000, method: str = "p
     return out
 
 
-def batch_benchmark(runs: int = 20000, method: str = "psmpc-fixed", case_name: str = "academic") -> dict:
+def batch_benchmark(runs: int = 20000, method: str = "psmpc-fixed", case_name: str = "academic",
+                    warm_up: int = 20, alone_runs: int | None = None) -> dict:
     """Closed-loop steps per second on one core, runs stepped together (the default ``--batch``) and one at a
     time (``--batch 1``) right after it, in this process, on the same design; and whether the two documents agree
-    apart from times. The Monte Carlo alone is timed (the design, the same for both, is left out)."""
+    apart from times. The Monte Carlo alone is timed (the design, the same for both, is left out).
+
+    ``alone_runs``: one at a time is timed on that many runs only (the building's take seconds each), and the
+    documents compared are those of these runs both ways; the batched rate is that of all ``runs``.
+    """
     from .sim.batch import default_batch
     from .sim.montecarlo import monte_carlo
 
     _, scenario = scenario_for(builtin_case(case_name), method)
     batch = default_batch(scenario)
-    monte_carlo(scenario, 20, 0, workers=1, batch=batch)             # warm up: imports, regions, caches
+    monte_carlo(scenario, warm_up, 0, workers=1, batch=batch)        # warm up: imports, regions, caches
+    few = runs if alone_runs is None else min(runs, alone_runs)
     seconds, docs = {}, {}
-    for label, b in (("batched", batch), ("one_at_a_time", 1)):
+    for label, b, n in (("batched", batch, runs), ("one_at_a_time", 1, few)):
         t0 = time.perf_counter()
-        res = monte_carlo(scenario, runs, 0, workers=1, batch=b)
+        res = monte_carlo(scenario, n, 0, workers=1, batch=b)
         seconds[label] = time.perf_counter() - t0
-        doc = res.document(case_name, method)
-        docs[label] = json.loads(json.dumps({k: v for k, v in doc.items() if k != "step_time_ms"}))
-    steps = runs * scenario.steps
-    out = {"case": case_name, "method": method, "runs": runs, "steps": scenario.steps, "batch": min(batch, runs),
-           "steps_per_second_batched": steps / seconds["batched"],
-           "steps_per_second_one_at_a_time": steps / seconds["one_at_a_time"],
+        if n == few:
+            doc = res.document(case_name, method)
+            docs[label] = json.loads(json.dumps({k: v for k, v in doc.items() if k != "step_time_ms"}))
+    if "batched" not in docs:                   # the same runs both ways, for the comparison
+        doc = monte_carlo(scenario, few, 0, workers=1, batch=batch).document(case_name, method)
+        docs["batched"] = json.loads(json.dumps({k: v for k, v in doc.items() if k != "step_time_ms"}))
+    out = {"case": case_name, "method": method, "runs": runs, "runs_one_at_a_time": few, "steps": scenario.steps,
+           "batch": min(batch, runs),
+           "steps_per_second_batched": runs * scenario.steps / seconds["batched"],
+           "steps_per_second_one_at_a_time": few * scenario.steps / seconds["one_at_a_time"],
            "counts_identical": _same_counts(docs["batched"], docs["one_at_a_time"]),
            "identical_apart_from_times": docs["batched"] == docs["one_at_a_time"]}
     out["ratio"] = out["steps_per_second_batched"] / out["steps_per_second_one_at_a_time"]
@@ -307,6 +317,18 @@ def batch_benchmark(runs: int = 20000, method: str = "psmpc-fixed", case_name: s
     except OSError:  # pragma: no cover - platforms without it
         out["load_average"] = None
     return out
+
+
+def _print_batch(batch: dict, out) -> None:
+    alone = batch.get("runs_one_at_a_time", batch["runs"])
+    out(f"batched closed loops ({batch['case']}, {batch['method']}, {batch['runs']} runs, one core): "
+        f"{batch['steps_per_second_batched']:.0f} steps/s with --batch {batch['batch']}, "
+        f"{batch['steps_per_second_one_at_a_time']:.0f} with --batch 1"
+        + (f" ({alone} runs)" if alone != batch["runs"] else "") + f": {batch['ratio']:.1f}x; documents "
+        + (f"of {alone} runs " if alone != batch["runs"] else "")
+        + ("identical apart from times" if batch["identical_apart_from_times"] else
+           "equal in counts and strategies, costs to round-off" if batch["counts_identical"] else "DIFFERENT")
+        + (f" (load average {batch['load_average'][0]:.1f})" if batch["load_average"] else ""))
 
 
 def psmpc_of_benchmark(steps: int = 25, seeds: int = 2, case_name: str = "of-double-integrator") -> dict:
@@ -381,8 +403,8 @@ def _stats(t: np.ndarray) -> dict:
 
 
 def run_bench(json_path=None, quick: bool = False,
-              parts=("latency", "peers", "memory", "throughput", "batch", "scaling", "scaling-network", "tracking",
-                     "fleets", "psmpc-of"),
+              parts=("latency", "peers", "memory", "throughput", "batch", "batch-building", "scaling",
+                     "scaling-network", "tracking", "fleets", "psmpc-of"),
               out=print) -> dict:
     """Measure and print; write JSON to ``json_path`` if given.
 
@@ -468,12 +490,13 @@ def run_bench(json_path=None, quick: bool = False,
               f"({t['batches']} batches, {100 * t['overhead']:.0f} % not simulating)")
     batch = batch_benchmark(2000 if quick else 20000) if "batch" in parts else None
     if batch is not None:
-        print(f"batched closed loops ({batch['case']}, {batch['method']}, {batch['runs']} runs, one core): "
-              f"{batch['steps_per_second_batched']:.0f} steps/s with --batch {batch['batch']}, "
-              f"{batch['steps_per_second_one_at_a_time']:.0f} with --batch 1: {batch['ratio']:.1f}x; documents "
-              + ("identical apart from times" if batch["identical_apart_from_times"] else
-                 "equal in counts and strategies, costs to round-off" if batch["counts_identical"] else "DIFFERENT")
-              + (f" (load average {batch['load_average'][0]:.1f})" if batch["load_average"] else ""))
+        _print_batch(batch, print)
+    # the building: a weather preview and time-varying bounds, one day of 15-minute steps per run
+    batch_building = (batch_benchmark(64 if quick else 604, case_name="building", warm_up=2,
+                                      alone_runs=3 if quick else 10)
+                      if "batch-building" in parts else None)
+    if batch_building is not None:
+        _print_batch(batch_building, print)
     scaling = None
     if "scaling" in parts:
         from .scaling import scaling_study
@@ -553,8 +576,8 @@ def run_bench(json_path=None, quick: bool = False,
               f"after {psmpc_of['fast_ms']['median_ms']:.1f} ms ({psmpc_of['fast_sdp_solves_per_step']:.2f}): "
               f"{psmpc_of['ratio']:.1f}x")
     doc = {"machine": platform.machine(), "python": platform.python_version(), "entries": entries,
-           "peers": peers, "memory": memory, "throughput": throughput, "batch": batch, "scaling": scaling,
-           "scaling_network": network, "tracking": tracking, "fleets": fleets, "psmpc_of": psmpc_of}
+           "peers": peers, "memory": memory, "throughput": throughput, "batch": batch, "batch_building": batch_building,
+           "scaling": scaling, "scaling_network": network, "tracking": tracking, "fleets": fleets, "psmpc_of": psmpc_of}
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(doc, indent=2))

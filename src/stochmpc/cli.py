@@ -13,6 +13,10 @@ from pathlib import Path
 
 from ._checks import InputError
 
+# the sections of `stochmpc bench` (stochmpc.bench.run_bench)
+BENCH_PARTS = ("latency", "peers", "memory", "throughput", "batch", "batch-building", "scaling", "scaling-network",
+               "tracking", "fleets", "psmpc-of")
+
 
 class _Refusals(Exception):
     """Several user errors at once (``compare`` where no method has a design): one ``error:`` line each."""
@@ -102,9 +106,10 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--workers", type=int, metavar="W", help="local worker processes (default: number of cores)")
         q.add_argument("--batch", type=int, metavar="B",
                        help="closed loops stepped together as arrays; 1 is one run at a time; the document is the "
-                            "same whatever B. Batched methods: psmpc-fixed, tsmpc, nominal, ifsmpc, rismpc, "
-                            "psmpc-of-fixed (without a preview); the others go one at a time and say so (default: "
-                            "4096 for a batched method if a short pilot finds it faster than one at a time, else 1)")
+                            "same whatever B. Batched methods: psmpc-fixed (also with a preview), tsmpc, nominal, "
+                            "ifsmpc, rismpc, psmpc-of-fixed; the others go one at a time and say so (default: 4096 "
+                            "for a batched method if its first 64 runs stepped together miss their stored regions at "
+                            "most once in two loop-steps, else 1)")
         q.add_argument("--scheduler", metavar="ADDRESS",
                        help="Dask scheduler address, tcp://host:8786 (default: none, local processes)")
         q.add_argument("--quiet", action="store_true",
@@ -131,6 +136,8 @@ def _parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="per-step latency against reference implementations", formatter_class=_Help)
     b.add_argument("--json", metavar="PATH", help="write the timings (JSON) to PATH (default: none)")
     b.add_argument("--quick", action="store_true", help="fewer repetitions")
+    b.add_argument("--parts", metavar="P,...",
+                   help="comma-separated sections to run, of: " + ", ".join(BENCH_PARTS) + " (default: all)")
     return p
 
 
@@ -461,7 +468,14 @@ def _cmd_reproduce(args) -> None:
 def _cmd_bench(args) -> None:
     from .bench import run_bench
 
-    run_bench(args.json, quick=args.quick)
+    parts = BENCH_PARTS
+    if args.parts is not None:
+        parts = tuple(p.strip() for p in args.parts.split(",") if p.strip())
+        unknown = [p for p in parts if p not in BENCH_PARTS]
+        if unknown or not parts:
+            raise InputError("--parts", f"unknown section {unknown[0]!r}; one of {', '.join(BENCH_PARTS)}" if unknown
+                             else "names no section")
+    run_bench(args.json, quick=args.quick, parts=parts)
 
 
 COMMANDS = {"cases": _cmd_cases, "methods": _cmd_methods, "reproduce": _cmd_reproduce, "bench": _cmd_bench,

@@ -289,9 +289,9 @@ def run_case(case: Case, method: str | None = None, *, runs: int | None = None, 
         Keep the whole records of the first this-many runs (``run.result.records``).
     batch : int, optional
         Runs stepped together as arrays (``--batch``). Default, where the method is batched (``psmpc-fixed``,
-        ``tsmpc``, ``nominal``, ``ifsmpc``, ``rismpc``, ``psmpc-of-fixed``, without a preview):
-        ``stochmpc.sim.batch.default_batch`` (4096, fewer for long runs of large systems) if a short pilot finds it
-        faster than one run at a time (``stochmpc.sim.batch.pilot_batch``), else 1; elsewhere 1. A method that is
+        ``tsmpc``, ``nominal``, ``ifsmpc``, ``rismpc``, ``psmpc-of-fixed``; with a preview only ``psmpc-fixed``):
+        ``stochmpc.sim.batch.default_batch`` (4096, fewer for long runs of large systems) if a short pilot of the
+        first runs stepped together meets few misses (``stochmpc.sim.batch.pilot_batch``), else 1; elsewhere 1. A method that is
         not batched runs one at a time (and ``log`` is told so when more was asked). The document is the same
         whatever ``batch``.
 
@@ -395,8 +395,8 @@ def _batch_for(scenario, method: str, batch: int | None, log: Callable[[str], No
         return 1
     if not batch_supported(scenario):
         if asked is not None and log is not None:
-            log(f"--batch: {method} is not batched on this case (batched: {', '.join(BATCHED_METHODS)}, without a "
-                "preview); its runs go one at a time")
+            log(f"--batch: {method} is not batched on this case (batched: {', '.join(BATCHED_METHODS)}; with a "
+                "preview only psmpc-fixed); its runs go one at a time")
         return 1
     return pilot_batch(scenario, seed, runs) if asked is None else asked
 

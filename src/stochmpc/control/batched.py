@@ -15,6 +15,11 @@ outside the common path (infeasible S1, S2 without a region, the fallback, the s
 loaded into it. The S1/S2 choice, the fallback and every count therefore stay per loop and follow the same
 rules; plans agree with the one-at-a-time path to round-off.
 
+With a preview (the building's weather, §4.3), ``psmpc-fixed`` is batched by :class:`BatchedPreviewPSMPC`: the
+preview is the same for every loop at a given t (all start at t = 0 and step in lockstep), so each step's QPs
+share their matrices and differ only in the parameter; regions per active set, affine in it, get a per-step
+offset computed once for the batch.
+
 The other batched methods follow the same pattern: ``tsmpc`` (:class:`BatchedTubeMPC`), ``nominal``
 (:class:`BatchedNominalMPC`), ``ifsmpc`` and ``rismpc`` (:class:`BatchedPRSMPC`), whose scalar controllers solve
 one QP per step with DAQP and whose batched steppers answer it from regions of their own store, and
@@ -25,20 +30,23 @@ one QP per step with DAQP and whose batched steppers answer it from regions of t
 from __future__ import annotations
 
 from collections.abc import Callable
+from contextlib import contextmanager
 from functools import partial
 
 import numpy as np
+from scipy import linalg
+from scipy.linalg.lapack import dpotrs as _potrs
 
 from .base import Controller, adopt_offline
 from .nominal import SOFT_TOL, NominalMPC
 from .output_feedback import OutputFeedbackPSMPC
 from .prs import IndirectFeedbackSMPC, RecoveryInitSMPC
-from .psmpc import FixedGainPSMPC
+from .psmpc import FixedGainPSMPC, Plan
 from .qp import CriticalRegions
 from .tube import TubeMPC
 
 STRATEGIES = (None, "reset", "predict")          # codes 0, 1, 2 (as sim.closed_loop.STRATEGY_CODES)
-OTHER_SETS = 8           # nominal, ifsmpc, rismpc: the other active sets a loop tries before its own solve
+OTHER_SETS = 8           # the other active sets a loop tries before its own solve (but tsmpc's)
 
 
 BATCHED = (FixedGainPSMPC, TubeMPC, NominalMPC, IndirectFeedbackSMPC, RecoveryInitSMPC, OutputFeedbackPSMPC)
@@ -47,8 +55,9 @@ BATCHED = (FixedGainPSMPC, TubeMPC, NominalMPC, IndirectFeedbackSMPC, RecoveryIn
 def batched_controller(factory: Callable[[], Controller], size: int) -> Batched | None:
     """A batched stepper of ``size`` loops for the controllers ``factory`` makes, or None if they are not batched.
 
-    Batched, each without a preview: ``psmpc-fixed`` (:class:`~stochmpc.control.psmpc.FixedGainPSMPC`) on its
-    lean path with its critical regions on, ``tsmpc`` (:class:`~stochmpc.control.tube.TubeMPC`, no hard inputs,
+    Batched: ``psmpc-fixed`` (:class:`~stochmpc.control.psmpc.FixedGainPSMPC`, condensed QP) on its lean path
+    with its critical regions on, and with a preview (:class:`BatchedPreviewPSMPC`, regions on); and, each
+    without a preview, ``tsmpc`` (:class:`~stochmpc.control.tube.TubeMPC`, no hard inputs,
     regions on), ``nominal`` (:class:`~stochmpc.control.nominal.NominalMPC`), ``ifsmpc`` and ``rismpc``
     (:mod:`stochmpc.control.prs`) and ``psmpc-of-fixed``
     (:class:`~stochmpc.control.output_feedback.OutputFeedbackPSMPC`, whose inner p-SMPC is batched as
@@ -64,6 +73,9 @@ def batched_controller(factory: Callable[[], Controller], size: int) -> Batched 
         return None
     if type(ctrl) is FixedGainPSMPC and ctrl._lean and ctrl._use_regions:
         return BatchedFixedGainPSMPC(ctrl, size)
+    if (type(ctrl) is FixedGainPSMPC and ctrl._preview is not None and ctrl.explicit_regions
+            and ctrl._G.shape[0]):
+        return BatchedPreviewPSMPC(ctrl, size)
     if type(ctrl) is TubeMPC and ctrl._use_regions and not ctrl._hard.size and ctrl._preview is None:
         return BatchedTubeMPC(ctrl, size)
     if type(ctrl) is NominalMPC and ctrl._preview is None and ctrl._G.shape[0]:
@@ -78,7 +90,8 @@ def batched_controller(factory: Callable[[], Controller], size: int) -> Batched 
 
 def _clear_step_flags(batch) -> None:
     """A new batch of loops: every loop's strategy and flags of the last step at zero, and the counts of steps
-    answered by a region or by the scalar controller."""
+    answered by a region or by the scalar controller, and the misses (region products that certified no loop,
+    solver calls outside the scalar step) that :func:`~stochmpc.sim.batch.pilot_batch` weighs."""
     B = batch.B
     batch.strategy = np.zeros(B, dtype=np.int8)
     batch.fallback = np.zeros(B, dtype=bool)
@@ -86,6 +99,7 @@ def _clear_step_flags(batch) -> None:
     batch.softened = np.zeros(B, dtype=bool)
     batch.region_hits = 0
     batch.scalar_steps = 0
+    batch.misses = 0
 
 
 class BatchedFixedGainPSMPC:
@@ -118,6 +132,7 @@ class BatchedFixedGainPSMPC:
         # regions are shared objects of the design's store: loops refer to them by index in these lists
         self._r1: list = []
         self._r1_id: dict = {}
+        self._hits1: list[int] = []          # loops each S1 region has certified in this batch
         self._a2: list[bytes] = []
         self._a2_id: dict = {}
         self._hits2: dict = {}
@@ -146,6 +161,7 @@ class BatchedFixedGainPSMPC:
         if k is None:
             k = self._r1_id[id(region)] = len(self._r1)
             self._r1.append(region)
+            self._hits1.append(0)
         return k
 
     def _index2(self, active) -> int:
@@ -273,11 +289,11 @@ class BatchedFixedGainPSMPC:
     def _s1_batch(self, X):
         """S1 at every loop's x_t: (cost, K_bar x_t, w, candidate data, certified, S1 infeasible).
 
-        Each loop's own region first (the one its last S1 solve found, as the scalar step), then the other
-        regions this batch has met, in the order met; a loop none of them certifies is solved by DAQP and its
-        region is tried on the loops still left. Only regions met in this batch are tried (not the process-wide
-        store, which depends on what ran before), so a batch's numbers depend on its own runs alone: the
-        document is the same whichever worker ran which batch.
+        Each loop's own region first (the one its last S1 solve found, as the scalar step), then the OTHER_SETS
+        regions this batch has met that certified most loops (ties in the order met); a loop none of them
+        certifies is solved by DAQP and its region is tried on the loops still left. Only regions met in this batch
+        are tried (not the process-wide store, which depends on what ran before), so a batch's numbers depend on
+        its own runs alone: the document is the same whichever worker ran which batch.
         """
         B, n_q = self.B, self._nq
         c = self._c
@@ -290,7 +306,10 @@ class BatchedFixedGainPSMPC:
         else:
             for k in np.unique(own[own >= 0]):
                 self._try1(np.flatnonzero((own == k) & ~ok), k, X, cost1, Kx, W1, Q1, ok)
-        for k in range(len(self._r1)):
+        # then the regions this batch has certified most loops with, a few of them (as the other batched methods):
+        # past those a loop's own solve, whose region is then tried on the rest, costs less than products with
+        # every region met (hundreds on four-room)
+        for k in sorted(range(len(self._r1)), key=lambda k: -self._hits1[k])[:OTHER_SETS]:
             if ok.all():
                 break
             self._try1(np.flatnonzero(~ok), k, X, cost1, Kx, W1, Q1, ok)
@@ -309,6 +328,7 @@ class BatchedFixedGainPSMPC:
                 break
             i = left[0]
             c._s1_region = None
+            self.misses += 1
             cost, _, _, _ = c._solve_reset_lean(X[i])        # DAQP, as the scalar step; finds the region
             region = c._s1_region
             if cost is None or region is None:
@@ -328,6 +348,7 @@ class BatchedFixedGainPSMPC:
                 Kx[:], W1[:], Q1[:] = out, w, after
                 ok[:] = True
                 self._s1[:] = k
+                self._hits1[k] += X.shape[0]
                 return
             idx = np.arange(X.shape[0])
         elif not idx.size:
@@ -335,12 +356,14 @@ class BatchedFixedGainPSMPC:
         else:
             hit, w, value, out, after = _evaluate(region, X[idx])
         if not hit.any():
+            self.misses += 1
             return
         j = idx[hit]
         cost1[j] = value[hit] + self._c._jv0                       # (3.17), S1
         Kx[j], W1[j], Q1[j] = out[hit], w[hit], after[hit]
         ok[j] = True
         self._s1[j] = k
+        self._hits1[k] += j.size
 
     def _s2_batch(self, idx, Xc, J, jv):
         """S2 from each candidate's x_bar_t at table row J: the loop's own active set first, then the others."""
@@ -353,9 +376,9 @@ class BatchedFixedGainPSMPC:
         for a in np.unique(own[own >= 0]):
             self._try2(np.flatnonzero((own == a) & ~ok), a, rows, Xc, jv, W2, Q2, cost2, ok, idx)
         if not ok.all():
-            # the other active sets this batch has met (not the process-wide store: see _s1_batch), those loops
-            # entered most first; ties in the order met
-            for a in sorted(range(len(self._a2)), key=lambda a: -self._hits2.get(self._a2[a], 0)):
+            # the other active sets this batch has met (not the process-wide store: see _s1_batch), the
+            # OTHER_SETS those loops entered most; ties in the order met
+            for a in sorted(range(len(self._a2)), key=lambda a: -self._hits2.get(self._a2[a], 0))[:OTHER_SETS]:
                 left = np.flatnonzero(~ok)
                 if not left.size:
                     break
@@ -420,6 +443,7 @@ class BatchedFixedGainPSMPC:
             c0 = np.array([g.c for g in regions])[at]
         hit = _checks_hold(out, region.n_check)
         if not hit.any():
+            self.misses += 1
             return
         value = np.einsum("ij,ij->i", P[hit], out[hit, region.q]) + (c0[hit] if distinct.size > 1 else c0)
         j = sel[hit]
@@ -427,6 +451,328 @@ class BatchedFixedGainPSMPC:
         ok[j] = True
         self._s2[idx[j]] = a
         self._hits2[active] = self._hits2.get(active, 0) + j.size
+
+
+class BatchedPreviewPSMPC(BatchedFixedGainPSMPC):
+    """B loops of one :class:`~stochmpc.control.psmpc.FixedGainPSMPC` design with a preview, stepped as arrays.
+
+    With the known offsets c_t of the plant (the weather term B_d d_bar_t of (4.17)) and the time-varying bounds
+    of (4.18) (``bound_delta``), the QP of S1 and S2 at time t is, in the condensed variables v of (3.28) with
+    K_t = K_bar,
+
+        min_v 0.5 v'Hv + (F p + df_t)'v   s.t.   G v <= beta_J + db_t - E p,
+
+    the mean cost J_m (3.18) and the rows (3.9)/(3.12) of the tightening table beta_J: p = x_t and J = 0 for S1,
+    p = x_bar_{t|t-1} and J the noise steps accumulated in X_{t|t-1} (3.8) for S2 (the initialisations (3.26)).
+    The preview enters through df_t, db_t and the cost's cross term p'g_t, which
+    :class:`~stochmpc.control.qp.PreviewTerms` computes from the drift s_k = sum_{j<k} Phi^{k-1-j} c_{t+j} and
+    the bound changes at t + k. Every loop of a campaign starts at t = 0 and steps in lockstep, so at a given t
+    these terms are the same for the whole batch, and each loop's QP differs from the others' only in p and J.
+
+    Why not regions in an augmented parameter (x, d_t): d_t has (N + 1) n + n_rows entries (about 1700 for the
+    building), so such a region is a matrix of that width per active set, and it would pay only if active sets
+    recurred over time. They do not: the horizon moves over the weather, and of 1800 loop-steps of the building
+    (12 runs, 150 steps) none kept the active set of its previous step (about 200 of the 858 rows active). What
+    the loops of one step do share is the active set itself (at B = 100 about 10 distinct sets per step). So the
+    regions are per active set A, affine in p, with an offset computed once per step for the whole batch; the
+    KKT conditions of A give
+
+        lambda_A = L_A p + l_{A,J,t},   l_{A,J,t} = -S_A^{-1} (beta_{J,A} + db_{t,A} + G_A H^{-1} df_t),
+        v        = V_A p + n_{A,J,t},   n_{A,J,t} = -H^{-1} (df_t + G_A' l_{A,J,t}),
+
+    with S_A = G_A H^{-1} G_A' (a Cholesky factor per set, from the Gram matrix G H^{-1} G' computed once per
+    design; a set whose factor is (nearly) singular, LICQ failing, stays with the solver) and L_A, V_A those of
+    :class:`~stochmpc.control.qp.CriticalRegions` (they do not depend on t). The matrix part is built once per
+    set met in a step (about 1 ms, as one DAQP solve), the offsets once per (set, J) in that step (a few
+    matrix-vector products), shared by every loop of the batch. A loop lies in the region when its
+    multipliers are non-negative and every row holds (to 10^-9, as the other regions); H being positive
+    definite, the point is then the unique optimum, the number DAQP returns to the solver's tolerance.
+
+    Per step: the k = 0 state rows (3.9) on every x_t at once (S1 exists only where they hold); S1 for the
+    admissible loops from the regions met in this step, those that certified most loops first; a loop none
+    certifies is solved by the scalar controller's own S1 code (DAQP, ``_solve_reset``), whose answer it takes,
+    and the region of that solve's active set is tried on the loops still left. Then the S1/S2 choice of
+    §3.2.4 per loop (``reset_policy``; the shifted candidate of §3.4.1, x_bar_{t|t-1} = Phi x_bar + B v_0 +
+    c_{t-1}), S2 the same way (``_solve_predict``) for the loops that need it, and a loop whose S2 fails takes
+    the scalar controller's whole step with its state loaded (the fallback, counted there). Only regions met
+    in this batch and step are used, so a batch's numbers depend on its own runs alone.
+    """
+
+    def __init__(self, scratch: FixedGainPSMPC, size: int) -> None:
+        self._c = c = scratch
+        self.B = int(size)
+        d = c.design
+        self._m, self._n, self._nv = d.m, d.n, c._H.shape[0]
+        self._nw, self._nq = self._nv + d.n, 0
+        self._K, self._Phi, self._Bu = d.K, d.Phi, d.B
+        self._C = d.state_rows.reshape(-1, d.n)
+        self._src = d.state_source.astype(int)
+        self._jv = np.asarray(c._jv_list, dtype=float)
+        self._zero_m = np.zeros(d.m)
+        adopt_offline(c, "batched-preview", partial(_preview_gram, c))
+        self._r1, self._r1_id, self._a2, self._a2_id = [], {}, [], {}       # (the scalar path's region indices)
+        self.reset()
+
+    # ------------------------------------------------------------------ regions of this step
+    def _begin(self, t: int) -> None:
+        """The preview terms of step t (once for the batch) and an empty set of regions."""
+        c = self._c
+        df, db, cross = c._preview.terms(t)
+        c._pv_df, c._pv_db, c._pv_cross = df, db, cross           # the scratch controller's solves at t
+        self._df, self._db, self._cross = df, db, cross
+        self._Hdf = c._pv_Hinv @ df
+        self._GHdf = c._pv_GH @ df
+        self._pieces: dict = {}
+        self._row_consts: dict = {}
+
+    def _piece(self, active: bytes):
+        """The t- and J-independent part of the region of an active set (None if degenerate): the stacked rows
+        (multipliers, every row, the value's quadratic part, the plan w = (v, p)), transposed, and its factors."""
+        if active in self._pieces:
+            return self._pieces[active]
+        c = self._c
+        A = np.frombuffer(active, dtype=np.intp)
+        H, F, n, nv = c._H, c._F, self._n, self._nv
+        piece = None
+        if A.size <= nv:
+            cf = None
+            if A.size:
+                try:
+                    cf = linalg.cho_factor(c._pv_GG[A][:, A], check_finite=False)         # S_A = G_A H^-1 G_A'
+                    diag = np.abs(np.diag(cf[0]))
+                    if not diag.min() > 1e-7 * diag.max():
+                        cf = None                       # LICQ fails (or nearly): the set stays with the solver
+                except linalg.LinAlgError:
+                    cf = None
+            if cf is not None or not A.size:
+                if A.size:
+                    GHA = c._pv_GH[A]
+                    Lp = -linalg.cho_solve(cf, c._pv_GHF[A] - c._E[A], check_finite=False)    # lambda_A = Lp p + l
+                    Vp = -c._pv_HinvF - GHA.T @ Lp                                          # v = Vp p + nu
+                else:
+                    GHA, Lp, Vp = np.zeros((0, nv)), np.zeros((0, n)), -c._pv_HinvF
+                VpT = np.ascontiguousarray(Vp.T)
+                VpH = VpT @ H
+                Qp = 0.5 * VpH @ Vp + F.T @ Vp + c._Y                                      # value: p'Qp p + qc'p + c
+                Qp = 0.5 * (Qp + Qp.T)
+                rowsT = np.hstack([-Lp.T, VpT @ c._pv_GT + c._pv_ET, Qp, VpT, np.eye(n)])  # (G Vp + E)' among them
+                piece = _PreviewPiece(A, cf, GHA, Vp, VpH + F.T, np.ascontiguousarray(rowsT), A.size + c._G.shape[0],
+                                      n, nv)
+        self._pieces[active] = piece
+        return piece
+
+    def _consts(self, piece, rows: np.ndarray) -> list:
+        """The offsets of a region at the table rows ``rows`` and this step's preview, [(const, c)] in their order:
+        the missing ones in one product each (cached for the step)."""
+        cache, pid = self._row_consts, id(piece)
+        missing = [int(j) for j in rows if (pid, int(j)) not in cache]
+        if missing:
+            c, A, tol, n = self._c, piece.active, CriticalRegions.TOL, self._n
+            beta, df, db = c._b_tables[missing], self._df, self._db                 # (k, rows)
+            if A.size:
+                lam, _ = _potrs(piece.cf[0], (beta[:, A] + (db[A] + self._GHdf[A])).T, lower=piece.cf[1])
+                lam = -lam.T                                                       # l_{A,J,t}, (k, |A|)
+            else:
+                lam = np.zeros((len(missing), 0))
+            nu = -self._Hdf - lam @ piece.GHA                                      # n_{A,J,t}, (k, nv)
+            slack = nu @ c._pv_GT
+            slack -= beta
+            slack -= db                                                            # G nu - beta_J - db_t
+            qc = nu @ piece.VpHF.T + (piece.Vp.T @ df + self._cross)
+            const = np.hstack([-lam - tol, slack - tol, qc, nu, np.zeros((len(missing), n))])
+            value = 0.5 * np.einsum("ij,ij->i", nu @ c._H, nu) + nu @ df
+            for k, j in enumerate(missing):
+                cache[(pid, j)] = (const[k], float(value[k]))
+        return [cache[(pid, int(j))] for j in rows]
+
+    def _try(self, piece, P, rows, jv, idx, ok, W, val, misses=None) -> int:
+        """A region at the loops ``idx`` (parameters P, table rows ``rows``), one product; returns the hits.
+        ``misses``: where given, each loop not certified gets the number of its failed checks."""
+        if piece is None or not idx.size:
+            return 0
+        r = rows[idx]
+        distinct = np.unique(r)
+        consts = self._consts(piece, distinct)
+        Pi = P[idx]
+        out = Pi @ piece.rowsT
+        if distinct.size == 1:
+            out += consts[0][0]
+            c0 = consts[0][1]
+        else:
+            at = np.searchsorted(distinct, r)
+            out += np.stack([k[0] for k in consts])[at]
+            c0 = np.array([k[1] for k in consts])[at]
+        hit = _checks_hold(out, piece.n_check)
+        if misses is not None and not hit.all():
+            misses[idx[~hit]] = np.count_nonzero(out[~hit, :piece.n_check] > 0.0, axis=1)
+        if not hit.any():
+            self.misses += 1                         # a product that certified no loop
+            return 0
+        j = idx[hit]
+        value = np.einsum("ij,ij->i", Pi[hit], out[hit, piece.q]) + (c0 if distinct.size == 1 else c0[hit])
+        W[j], val[j] = out[hit, piece.w], value + jv[j]                       # (3.17)
+        ok[j] = True
+        return int(j.size)
+
+    def _answer(self, P, rows, jv, sel, found, solve):
+        """Every selected loop's QP: (ok, w, cost, failed). ``found`` (this step's regions of the problem, a list
+        of [piece, hits]) is tried first; then ``solve(i)`` (the scalar controller's own code, DAQP) answers a
+        loop left, and the region of that solve's active set is tried on the others. The loop solved next is the
+        one that region misses by the fewest checks (the first, in loop order, on a tie): DAQP starts from the
+        active set of its last solve, so a near set costs it fewer iterations (the optimum is the same)."""
+        k = P.shape[0]
+        ok, failed = np.zeros(k, dtype=bool), np.zeros(k, dtype=bool)
+        W, val = np.empty((k, self._nw)), np.full(k, np.inf)
+        for entry in sorted(found, key=lambda e: -e[1]):
+            left = sel[~ok[sel]]
+            if not left.size:
+                break
+            h = self._try(entry[0], P, rows, jv, left, ok, W, val)
+            entry[1] += h
+            self.region_hits += h
+        misses = np.zeros(k, dtype=np.int64)
+        while True:
+            left = sel[~ok[sel] & ~failed[sel]]
+            if not left.size:
+                break
+            i = left[np.argmin(misses[left])]
+            self.misses += 1                        # a solver call outside the scalar step
+            answer = solve(int(i))
+            if answer is None:
+                failed[i] = True                    # infeasible (or the solver failed): decided by the caller
+                continue
+            active, w, value = answer
+            W[i], val[i], ok[i] = w, value, True    # the solver's own answer
+            if left.size > 1:                       # a region only where other loops may use it
+                piece = self._piece(active)
+                if piece is not None and not any(e[0] is piece for e in found):
+                    h = self._try(piece, P, rows, jv, left[left != i], ok, W, val, misses)
+                    self.region_hits += h
+                    found.append([piece, h + 1])
+        return ok, W, val, failed
+
+    def _solve1(self, X, t, i):
+        """S1 of loop i by the scalar controller's code (DAQP): (active set, w, cost) or None."""
+        c = self._c
+        plan = c._solve_reset(X[i], t)
+        if plan is None:
+            return None
+        return (np.flatnonzero(c._qp.last_duals > 0).astype(np.intp).tobytes(),
+                np.concatenate((plan.v, plan.xbar0)), plan.cost)
+
+    def _solve2(self, Xc, J, t, i):
+        """S2 of loop i from its candidate (x_bar_{t|t-1}, J steps) by the scalar controller's code (DAQP)."""
+        c = self._c
+        candidate = Plan(Xc[i], None, None, None, 0.0, "predict", int(J[i]), ubar0=self._zero_m, gain0=self._K)
+        plan = c._solve_predict(candidate, t)
+        if plan is None:
+            return None
+        return (np.flatnonzero(c._qp_predict.last_duals > 0).astype(np.intp).tobytes(),
+                np.concatenate((plan.v, plan.xbar0)), plan.cost)
+
+    # ------------------------------------------------------------------ the batched step
+    def step(self, X: np.ndarray) -> np.ndarray:
+        """One closed-loop step of every loop: X (B, n) measured states -> U (B, m) inputs.
+
+        Afterwards ``strategy``, ``fallback`` and ``infeasible`` say what each loop's step did.
+        """
+        c, B, t, m = self._c, self.B, self.t, self._m
+        X = np.ascontiguousarray(X, dtype=float)
+        U = np.empty((B, m))
+        self.fallback[:] = False
+        self.infeasible[:] = False
+        if t < c.constraints_from or not self._started.all():
+            self._all_scalar(X, U)
+            return U
+        with one_blas_thread():
+            self._step(X, U, t)
+        self.t = t + 1
+        return U
+
+    def _step(self, X: np.ndarray, U: np.ndarray, t: int) -> None:
+        c, B, m, nv = self._c, self.B, self._m, self._nv
+        self._begin(t)
+        Kx = X @ self._K.T
+        # (3.9) at k = 0 with X = 0, the bounds of time t: S1 exists only where x_t satisfies the state rows
+        if self._C.shape[0]:
+            now = c.design.state_rhs[0] + c.preview.deltas(t, 1)[0][self._src]
+            admissible = (X @ self._C.T - now).max(axis=1) <= 1e-12
+        else:
+            admissible = np.ones(B, dtype=bool)
+        zeros = np.zeros(B, dtype=np.int64)
+        jv1 = np.full(B, c._jv0)
+        found = []
+        ok1, W1, cost1, _ = self._answer(X, zeros, jv1, np.flatnonzero(admissible), found,
+                                         partial(self._solve1, X, t))
+        # the shifted candidate (§3.4.1) of every loop: x_bar_{t|t-1} = Phi x_bar + B v_0 + c_{t-1}, J + 1 steps
+        W = self._W
+        Xc = W[:, nv:] @ self._Phi.T + W[:, :m] @ self._Bu.T + c.preview.offsets(t - 1, 1)[0]
+        J2 = self._J + 1
+        jv2 = self._jv[np.minimum(J2, len(self._jv) - 1)]
+        if c.reset_policy == "feasible":
+            apply1 = ok1.copy()
+        else:
+            Vc = np.hstack([W[:, m:nv], np.zeros((B, m))])
+            Wc = np.hstack([Vc, Xc])
+            cost_c = np.einsum("ij,ij->i", Wc @ c._M, Wc) + Vc @ self._df + Xc @ self._cross + jv2
+            apply1 = ok1 & (cost1 <= cost_c)
+        need = np.flatnonzero(~apply1)
+        scalar = np.zeros(B, dtype=bool)
+        if need.size:
+            rows2 = np.minimum(J2, c._b_last)
+            # S1 and S2 are one problem: the regions S1 met in this step are tried first, fewest hits last
+            found2 = [[piece, 0] for piece, _ in sorted(found, key=lambda e: -e[1])]
+            ok2, W2, cost2, _ = self._answer(Xc, rows2, jv2, need, found2, partial(self._solve2, Xc, J2, t))
+            scalar[need[~ok2[need]]] = True                       # S2 failed: the fallback, by the scalar step
+            keep1 = ok2 & ok1 & (cost1 <= cost2)
+            apply1 |= keep1
+            k2 = np.flatnonzero(ok2 & ~keep1)
+            self._W[k2], self._J[k2], self._cost[k2], self._strat[k2] = W2[k2], J2[k2], cost2[k2], 2
+            self.strategy[k2] = 2
+            U[k2] = Kx[k2] + W2[k2, :m]                            # (3.28) with K_t = K_bar
+        k1 = np.flatnonzero(apply1)
+        self._W[k1], self._J[k1], self._cost[k1], self._strat[k1] = W1[k1], 0, cost1[k1], 1
+        self.strategy[k1] = 1
+        U[k1] = Kx[k1] + W1[k1, :m]
+        for i in np.flatnonzero(scalar):
+            U[i] = self._scalar(int(i), X[i])
+        self._has_q[:] = False
+
+    def _all_scalar(self, X: np.ndarray, U: np.ndarray) -> None:
+        """The first step and those before ``constraints_from``: every loop's scalar step (one if they coincide)."""
+        if self.t == 0 and (X == X[0]).all():
+            U[:] = self._scalar(0, X[0])
+            for name in ("_started", "_W", "_Q", "_has_q", "_J", "_cost", "_strat", "_s1", "_s2",
+                         "strategy", "fallback", "infeasible"):
+                a = getattr(self, name)
+                a[1:] = a[0]
+        else:
+            for i in range(self.B):
+                U[i] = self._scalar(i, X[i])
+        self.t += 1
+
+
+class _PreviewPiece:
+    """The t- and J-independent part of an active set's region (:class:`BatchedPreviewPSMPC`)."""
+
+    __slots__ = ("active", "cf", "GHA", "Vp", "VpHF", "rowsT", "n_check", "q", "w")
+
+    def __init__(self, active, cf, GHA, Vp, VpHF, rowsT, n_check, n, nv) -> None:
+        self.active, self.cf, self.GHA, self.Vp, self.VpHF = active, cf, GHA, Vp, VpHF
+        self.rowsT, self.n_check = rowsT, n_check
+        self.q = slice(n_check, n_check + n)
+        self.w = slice(n_check + n, n_check + n + nv + n)
+
+
+def _preview_gram(c: FixedGainPSMPC) -> None:
+    """What the preview regions of a design share: H^-1, G H^-1, the Gram matrix G H^-1 G', H^-1 F, G H^-1 F."""
+    Hinv = np.linalg.inv(c._H)
+    Hinv = 0.5 * (Hinv + Hinv.T)
+    GH = c._G @ Hinv
+    GG = GH @ c._G.T
+    c._pv_Hinv, c._pv_GH, c._pv_GG = Hinv, GH, 0.5 * (GG + GG.T)
+    c._pv_HinvF, c._pv_GHF = Hinv @ c._F, GH @ c._F
+    c._pv_GT, c._pv_ET = np.ascontiguousarray(c._G.T), np.ascontiguousarray(c._E.T)
 
 
 class BatchedTubeMPC:
@@ -521,6 +867,7 @@ class BatchedTubeMPC:
             return
         hit, w, _, Kx, _ = _evaluate(self._r[k], X[idx])
         if not hit.any():
+            self.misses += 1
             return
         j = idx[hit]
         V = w[hit, :self._nv]
@@ -592,6 +939,7 @@ class _OneProblemBatch:
         hit = (out[:, :region.n_check].max(axis=1) <= 0.0 if region.n_check
                else np.ones(sel.size, dtype=bool))             # no rows at all: the unconstrained optimum
         if not hit.any():
+            self.misses += 1
             return
         j = sel[hit]
         W[j] = out[hit, region.w]
@@ -889,7 +1237,7 @@ class BatchedOutputFeedbackPSMPC:
         self.x_hat = np.tile(self._of._x_hat0, (self.B, 1))
 
     def __getattr__(self, name):
-        if name in ("strategy", "fallback", "infeasible", "softened", "region_hits", "scalar_steps", "t"):
+        if name in ("strategy", "fallback", "infeasible", "softened", "region_hits", "scalar_steps", "misses", "t"):
             return getattr(self._inner, name)
         raise AttributeError(name)
 
@@ -907,10 +1255,57 @@ class BatchedOutputFeedbackPSMPC:
         return U
 
 
+def _blas_thread_setters() -> list:
+    """OpenBLAS's ``openblas_set_num_threads_local`` of the libraries NumPy and SciPy bundle (none found: [])."""
+    global _SETTERS
+    if _SETTERS is None:
+        import ctypes
+        import glob
+        import importlib.util
+        import os
+
+        _SETTERS = []
+        for pkg in ("numpy", "scipy"):
+            spec = importlib.util.find_spec(pkg)
+            if spec is None or not spec.origin:
+                continue
+            libs = os.path.join(os.path.dirname(os.path.dirname(spec.origin)), f"{pkg}.libs")
+            for path in sorted(glob.glob(os.path.join(libs, "*openblas*.so*"))):
+                try:
+                    setter = ctypes.CDLL(path).openblas_set_num_threads_local
+                except (OSError, AttributeError):
+                    continue
+                setter.restype, setter.argtypes = ctypes.c_int, [ctypes.c_int]
+                _SETTERS.append(setter)
+    return _SETTERS
+
+
+_SETTERS: list | None = None
+
+
+@contextmanager
+def one_blas_thread():
+    """BLAS and LAPACK on one thread in the calling thread (OpenBLAS's thread-local setting), restored after.
+
+    The preview stepper factors and multiplies matrices of a few hundred rows; on a loaded machine OpenBLAS's
+    threads wait on each other (a 200 x 200 Cholesky factor measured 0.2 ms on one thread, 15-60 ms on two shared
+    cores). Numbers agree to round-off either way; where the setting is not found, nothing changes.
+    """
+    setters = _blas_thread_setters()
+    before = [f(1) for f in setters]
+    try:
+        yield
+    finally:
+        for f, n in zip(setters, before):
+            f(n)
+
+
 def _checks_hold(out: np.ndarray, n_check: int) -> np.ndarray:
     """out[:, :n_check].max(axis=1) <= 0 (a region's KKT checks all hold), as column maxima: few columns, many rows."""
     if n_check == 0:
         return np.ones(out.shape[0], dtype=bool)
+    if n_check > 4 * out.shape[0]:                   # many columns, few rows: one reduction per row
+        return out[:, :n_check].max(axis=1) <= 0.0
     worst = out[:, 0].copy()
     for j in range(1, n_check):
         np.maximum(worst, out[:, j], out=worst)
@@ -926,5 +1321,5 @@ def _evaluate(region, P: np.ndarray):
     return inside, out[:, region.w], value, out[:, region.o], out[:, region.after]
 
 
-Batched = (BatchedFixedGainPSMPC | BatchedTubeMPC | BatchedNominalMPC | BatchedPRSMPC
+Batched = (BatchedFixedGainPSMPC | BatchedPreviewPSMPC | BatchedTubeMPC | BatchedNominalMPC | BatchedPRSMPC
            | BatchedOutputFeedbackPSMPC)

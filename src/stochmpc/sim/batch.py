@@ -11,7 +11,9 @@ whatever B: exactly in counts and strategies, to round-off in costs.
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from collections.abc import Callable
 
 import numpy as np
 from numpy.random.bit_generator import ISeedSequence
@@ -24,7 +26,8 @@ from .closed_loop import VIOLATION_TOL, RunRecord, Scenario, counted_from, noise
 # the methods whose closed loops can be stepped together (stochmpc.control.batched.batched_controller)
 BATCHED_METHODS = ("psmpc-fixed", "tsmpc", "nominal", "ifsmpc", "rismpc", "psmpc-of-fixed")
 DEFAULT_BATCH = 4096         # loops stepped together where the method is batched (``--batch``), at most
-BATCH_BYTES = 64 * 2**20     # and no more than this much memory for a batch's trajectories
+BATCH_BYTES = 128 * 2**20    # and no more than this much memory for a batch's trajectories (about
+                             # 300 MB of a worker's memory at most: the building's 604 runs)
 
 
 def default_batch(scenario: Scenario) -> int:
@@ -34,21 +37,36 @@ def default_batch(scenario: Scenario) -> int:
     return int(min(DEFAULT_BATCH, max(64, BATCH_BYTES // per_run)))
 
 
-PILOT_RUNS = 64              # the default B's pilot: runs stepped together,
-PILOT_ALONE = 8              # and runs one at a time, both timed
+PILOT_RUNS = 64              # the default B's pilot: the campaign's first runs stepped together
+PILOT_ALONE = 8              # campaigns of this many runs or fewer go one at a time, without a pilot
+PILOT_MISS_RATE = 0.5        # misses per loop-step (scalar steps, solver calls, fruitless region products) allowed
+PILOT_STEPS = 50             # the pilot's runs are this many steps long at most (the campaign's first steps)
 
 
-def pilot_batch(scenario: Scenario, seed: int, runs: int, clock=time.perf_counter) -> int:
-    """The default ``--batch`` of a campaign: :func:`default_batch` where a pilot finds stepping runs together
-    faster, else 1.
+def pilot_misses(ctrl) -> int:
+    """What a batched stepper did that stepping loops together does not amortise: its scalar steps (a loop
+    through the scalar controller's own code), its other solver calls, and its region products that certified no
+    loop."""
+    return int(ctrl.scalar_steps + ctrl.misses)
 
-    What the pilot measures: the wall time per run of the campaign's first PILOT_ALONE runs (seed ``seed``) one at
-    a time, then of its first min(runs, PILOT_RUNS) runs stepped together, in this process. The batched time
-    includes building the critical regions those runs meet: where the loops keep entering new ones (many active
-    sets, as ``nominal`` on ``four-room``), that cost and the solver calls outweigh the shared products and one at
-    a time is faster. The batched runs are given up as soon as they have taken as long as they would one at a
-    time (one at a time is then the faster), so the pilot costs at most about twice PILOT_RUNS lone runs. A
-    campaign of PILOT_ALONE runs or fewer goes one at a time without a pilot; the pilot's runs are not kept.
+
+def pilot_batch(scenario: Scenario, seed: int, runs: int) -> int:
+    """The default ``--batch`` of a campaign: :func:`default_batch` where a pilot finds that stepping runs together
+    pays, else 1.
+
+    The pilot steps the campaign's first min(runs, PILOT_RUNS) runs (seed ``seed``) together over their first
+    min(steps, PILOT_STEPS) steps and counts its misses
+    (:func:`pilot_misses`): the work a batched step does per loop rather than once for all. Where most loops are
+    answered by the regions they met before, a batched step costs a few products for all loops; where loops keep
+    entering new regions (many active sets, as ``rismpc`` on ``four-room``) or walk many stored regions before one
+    certifies them (``psmpc-fixed`` on ``four-room``), each miss costs about a lone step or more, and one at a time
+    is faster. The runs are stepped together if the pilot's misses stay at or below PILOT_MISS_RATE per loop-step.
+    Measured on the built-in cases (``docs/performance.md``): every (case, method) pair at 0.25 misses per
+    loop-step or fewer was faster together (2.3 to 160 times at 64 to 1024 runs), the two pairs at 1.6 and 2.1 were
+    slower (0.25 to 0.9 times). The pilot stops as soon as its misses exceed the rate; it cost 1 to 35 lone runs
+    there (0.01 to 1.2 s). The choice depends on the case, the method and the seed alone, not on the machine or its load: the same
+    campaign is always batched the same way. A campaign of PILOT_ALONE runs or fewer goes one at a time without a
+    pilot; the pilot's runs are not kept.
 
     Whatever it chooses, the document has the same counts and strategies, and costs equal to round-off (the
     batched path's sums are grouped differently): the pilot changes how fast the numbers come, not which.
@@ -56,17 +74,10 @@ def pilot_batch(scenario: Scenario, seed: int, runs: int, clock=time.perf_counte
     if runs <= PILOT_ALONE:
         return 1
     seeds = child_seeds(seed, range(min(runs, PILOT_RUNS)))
-    t0 = clock()
-    for s in seeds[:PILOT_ALONE]:
-        scenario.run(s)
-    alone = (clock() - t0) / PILOT_ALONE
-    t0 = clock()
-    # given up once it has taken as long as its runs one at a time would: the pilot costs at most that
-    done = _simulate_batch(scenario, seeds, [False] * len(seeds), deadline=t0 + alone * len(seeds), clock=clock)
-    if done is None:
-        return 1
-    together = (clock() - t0) / len(seeds)
-    return default_batch(scenario) if together < alone else 1
+    pilot = dataclasses.replace(scenario, steps=min(scenario.steps, PILOT_STEPS))
+    allowed = PILOT_MISS_RATE * len(seeds) * pilot.steps
+    done = _simulate_batch(pilot, seeds, [False] * len(seeds), give_up=lambda c: pilot_misses(c) > allowed)
+    return default_batch(scenario) if done is not None else 1
 
 
 # the constants of NumPy's SeedSequence hash (numpy/random/bit_generator.pyx), for child_states
@@ -183,14 +194,17 @@ def child_seeds(seed: int, indices) -> list:
 
 
 def batch_supported(scenario: Scenario) -> bool:
-    """Can ``scenario``'s runs be stepped together? (A batched controller, no preview.)
+    """Can ``scenario``'s runs be stepped together? (A batched controller for its controllers.)
+
+    A preview (known offsets and time-varying bounds) is the same for every run at a given t, since all runs start
+    at t = 0 and step in lockstep: the plant gets the offset of step t on (B, n) arrays, the violations are counted
+    against the bounds of time t, and ``psmpc-fixed`` is batched with it
+    (:class:`~stochmpc.control.batched.BatchedPreviewPSMPC`); the other methods' steppers refuse a preview.
 
     A case's measurement noise does not matter to the state-feedback controllers: they measure the state, and the
     process noise is drawn first from each run's stream, so it is the same with or without it. The
     output-feedback one (``psmpc-of-fixed``) measures y = C x + v, drawn as the one-at-a-time path draws it.
     """
-    if getattr(scenario, "preview", None) is not None:
-        return False
     if getattr(type(scenario), "run", None) is not Scenario.run or not hasattr(scenario, "controller_factory"):
         return False          # networks, fleets and tracking scenarios have loops of their own
     return batched_controller(scenario.controller_factory, 1) is not None
@@ -420,10 +434,10 @@ def simulate_batch(scenario: Scenario, seeds: list, keep: list[bool]) -> list[Ru
     return _simulate_batch(scenario, seeds, keep).records()
 
 
-def _simulate_batch(scenario: Scenario, seeds: list, keep: list[bool], deadline: float | None = None,
-                    clock=time.perf_counter) -> BatchOutcome | None:
-    """:func:`simulate_batch` as a BatchOutcome; None if ``clock()`` passes ``deadline`` before a step (the pilot's
-    limit)."""
+def _simulate_batch(scenario: Scenario, seeds: list, keep: list[bool],
+                    give_up: Callable[[object], bool] | None = None) -> BatchOutcome | None:
+    """:func:`simulate_batch` as a BatchOutcome; None if ``give_up(stepper)`` holds before a step or at the end (the
+    pilot's limit)."""
     sc = scenario
     B, steps = len(seeds), sc.steps
     sys = sc.system
@@ -451,9 +465,10 @@ def _simulate_batch(scenario: Scenario, seeds: list, keep: list[bool], deadline:
     limits = sc.input_limits
     saturated = np.zeros((B, m), dtype=np.int64) if limits is not None else None
     At, Bt, Bwt = sys.A.T, sys.B.T, sys.Bw.T
+    preview = sc.preview
     timer = time.perf_counter
     for t in range(steps):
-        if deadline is not None and clock() > deadline:
+        if give_up is not None and give_up(ctrl):
             return None
         t0 = timer()
         x = XT[t]
@@ -472,12 +487,18 @@ def _simulate_batch(scenario: Scenario, seeds: list, keep: list[bool], deadline:
         np.matmul(x, At, out=nxt)                                      # (3.1): x_{t+1} = A x_t + B u_t + Bw w_t
         nxt += u @ Bt
         nxt += Wn[:, t] @ Bwt
+        if preview is not None:
+            nxt += preview.offset[min(t, preview.length - 1)]          # the known offset of step t, every run's
+    if give_up is not None and give_up(ctrl):
+        return None
     # violations, their excess and the cost of every run at once, as simulate does per run
     xs = X[:, :-1]
     nc = len(sc.constraints)
     bounds = np.array([c.b for c in sc.constraints], dtype=float).reshape(nc)
     over = (np.stack([c.value(xs, U, sys) for c in sc.constraints], axis=1) if nc
             else np.zeros((B, 0, steps))) - bounds[None, :, None]
+    if preview is not None:
+        over -= preview.deltas(0, steps).T[None]                        # the bounds of time t (e.g. (4.18) at night)
     viol = over > VIOLATION_TOL * np.maximum(1.0, np.abs(bounds))[None, :, None]
     counted = np.arange(steps)[None, :] >= counted_from(sc)[:, None]
     excess = np.where(counted[None], np.maximum(over, 0.0), 0.0).sum(axis=2)
