@@ -221,17 +221,7 @@ class BatchedFixedGainPSMPC:
         self.fallback[:] = False
         self.infeasible[:] = False
         if t < c.constraints_from:
-            if t == 0 and (X == X[0]).all():
-                # every loop is fresh and starts from the same x_0: the same step, taken once
-                U[:] = self._scalar(0, X[0])
-                for name in ("_started", "_W", "_Q", "_has_q", "_J", "_cost", "_strat", "_s1", "_s2",
-                             "strategy", "fallback", "infeasible"):
-                    a = getattr(self, name)
-                    a[1:] = a[0]
-            else:
-                for i in range(B):
-                    U[i] = self._scalar(i, X[i])
-            self.t = t + 1
+            self._all_scalar(X, U)
             return U
         # S1 for every loop from the stored regions: its own first (as the scalar step), then the others
         cost1, Kx, W1, Q1, ok1, none1 = self._s1_batch(X)
@@ -285,6 +275,20 @@ class BatchedFixedGainPSMPC:
             U[i] = self._scalar(int(i), X[i])
         self.t = t + 1
         return U
+
+    def _all_scalar(self, X: np.ndarray, U: np.ndarray) -> None:
+        """The steps before ``constraints_from`` (and, with a preview, the first): every loop's scalar step; at
+        t = 0 from one common x_0, the same step taken once and copied to every loop."""
+        if self.t == 0 and (X == X[0]).all():
+            U[:] = self._scalar(0, X[0])
+            for name in ("_started", "_W", "_Q", "_has_q", "_J", "_cost", "_strat", "_s1", "_s2",
+                         "strategy", "fallback", "infeasible"):
+                a = getattr(self, name)
+                a[1:] = a[0]
+        else:
+            for i in range(self.B):
+                U[i] = self._scalar(i, X[i])
+        self.t += 1
 
     def _s1_batch(self, X):
         """S1 at every loop's x_t: (cost, K_bar x_t, w, candidate data, certified, S1 infeasible).
@@ -737,20 +741,6 @@ class BatchedPreviewPSMPC(BatchedFixedGainPSMPC):
         for i in np.flatnonzero(scalar):
             U[i] = self._scalar(int(i), X[i])
         self._has_q[:] = False
-
-    def _all_scalar(self, X: np.ndarray, U: np.ndarray) -> None:
-        """The first step and those before ``constraints_from``: every loop's scalar step (one if they coincide)."""
-        if self.t == 0 and (X == X[0]).all():
-            U[:] = self._scalar(0, X[0])
-            for name in ("_started", "_W", "_Q", "_has_q", "_J", "_cost", "_strat", "_s1", "_s2",
-                         "strategy", "fallback", "infeasible"):
-                a = getattr(self, name)
-                a[1:] = a[0]
-        else:
-            for i in range(self.B):
-                U[i] = self._scalar(i, X[i])
-        self.t += 1
-
 
 class _PreviewPiece:
     """The t- and J-independent part of an active set's region (:class:`BatchedPreviewPSMPC`)."""
