@@ -61,9 +61,9 @@ def pilot_batch(scenario: Scenario, seed: int, runs: int) -> int:
     entering new regions (many active sets, as ``rismpc`` on ``four-room``) or walk many stored regions before one
     certifies them (``psmpc-fixed`` on ``four-room``), each miss costs about a lone step or more, and one at a time
     is faster. The runs are stepped together if the pilot's misses stay at or below PILOT_MISS_RATE per loop-step.
-    Measured on the built-in cases (``docs/performance.md``): every (case, method) pair at 0.25 misses per
-    loop-step or fewer was faster together (2.3 to 160 times at 64 to 1024 runs), the two pairs at 1.6 and 2.1 were
-    slower (0.25 to 0.9 times). The pilot stops as soon as its misses exceed the rate; it cost 1 to 35 lone runs
+    Measured on the built-in cases (``docs/performance.md``): every (case, method) pair at 0.30 misses per
+    loop-step or fewer was faster together (1.7 to 160 times at 64 to 1024 runs), those at 1.6 and 2.1 were slower
+    (0.25 to 0.9 times). The pilot stops as soon as its misses exceed the rate; it cost 1 to 35 lone runs
     there (0.01 to 1.2 s). The choice depends on the case, the method and the seed alone, not on the machine or its load: the same
     campaign is always batched the same way. A campaign of PILOT_ALONE runs or fewer goes one at a time without a
     pilot; the pilot's runs are not kept.
