@@ -1,6 +1,7 @@
 """Batched closed loops with a preview (issue 24): the building's psmpc-fixed, the document the same whatever B."""
 
 import json
+from functools import partial
 
 import numpy as np
 import pytest
@@ -100,3 +101,93 @@ def test_preview_stepper_answers_from_regions(building):
     # region hits against what is not shared: solver calls, fruitless products and whole scalar steps
     assert stepper.region_hits > stepper.misses + stepper.scalar_steps
     assert (seen == 1).any() and (seen == 2).any()
+
+
+def _random_preview_scenario(seed):
+    """A small random plant under psmpc-fixed with a random preview (offsets, bound changes of every row): the draws
+    of the fuzzing that tried this stepper (2-4 states, both reset policies, constraints_from 0-3, hard input limits
+    in half of them; x0 shrunk until S1 exists there)."""
+    r = np.random.default_rng(seed)
+    n, m = int(r.integers(2, 5)), int(r.integers(1, 3))
+    A = r.normal(size=(n, n))
+    A *= r.uniform(0.7, 1.15) / max(abs(np.linalg.eigvals(A)))
+    plant = sm.LinearSystem(A=A, B=r.normal(size=(n, m)))
+    noise = sm.make_noise("gaussian", cov=np.eye(n) * r.uniform(0.02, 0.3) ** 2)
+    cons = [sm.ChanceConstraint("state", a=r.normal(size=n), b=float(r.uniform(0.3, 1.5)), p=float(r.uniform(0.05, 0.3)))
+            for _ in range(int(r.integers(1, 4)))]
+    if r.random() < 0.8:
+        umax = r.uniform(0.3, 2.0, size=m)
+        cons += sm.box_constraints("input", lower=-umax, upper=umax, p=float(r.uniform(0.02, 0.2)))
+    N, steps = int(r.integers(3, 8)), int(r.integers(15, 40))
+    T = steps + N + 2
+    offset = r.normal(size=(T, n)) * r.uniform(0, 0.3) * (r.random(size=(T, 1)) < 0.7)
+    delta = np.zeros((T, len(cons)))
+    mask = r.random(size=(T, len(cons))) < 0.4
+    delta[mask] = r.normal(size=mask.sum()) * r.uniform(0.05, 0.6)
+    if r.random() < 0.5:
+        delta = np.cumsum(delta * 0.3, axis=0)
+    preview = sm.Preview(offset, delta)
+    design = sm.design_psmpc(plant, noise, cons, Q=1.0, R=float(r.uniform(0.1, 2)), N=N,
+                             terminal_set=bool(r.random() < 0.3), terminal_inputs=bool(r.random() < 0.5))
+    first = int(r.integers(0, 4)) if r.random() < 0.5 else 0
+    policy = "cost" if r.random() < 0.5 else "feasible"
+    factory = partial(sm.FixedGainPSMPC, design, constraints_from=first, preview=preview, reset_policy=policy)
+    limits = None
+    if r.random() < 0.5:
+        u = r.uniform(0.2, 1.5, size=m)
+        limits = (-u, u)
+    x0 = r.normal(size=n) * r.uniform(0.1, 1.5)
+    for _ in range(4):
+        try:
+            factory().step(x0)
+            break
+        except sm.InfeasibleStart:
+            x0 = x0 * 0.3
+    return sm.Scenario(plant, noise, tuple(cons), factory, x0=x0, steps=steps, Q=np.eye(n), R=np.eye(m),
+                       constraints_from=first, preview=preview, input_limits=limits)
+
+
+def _same_records(alone, together):
+    for a, b in zip(alone, together, strict=True):
+        assert a.counts == b.counts
+        assert np.array_equal(a.violations, b.violations)
+        assert np.array_equal(a.strategy_steps, b.strategy_steps)
+        assert (a.saturated is None) == (b.saturated is None)
+        assert a.saturated is None or np.array_equal(a.saturated, b.saturated)
+        np.testing.assert_allclose(b.x, a.x, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(b.excess, a.excess, rtol=1e-9, atol=1e-9)
+        assert b.cost == pytest.approx(a.cost, rel=1e-9)
+
+
+# seed 11: reset_policy "cost", constraints_from 2, hard input limits; seed 29: "feasible", constraints_from 3, four
+# states. In both, S1 is often infeasible and S2 fails (no terminal set: the shifted plan violates a row), so the
+# fallback is taken through the scalar step with the loop's state loaded, and the loops after it go on from the
+# shifted plan; S2 succeeds at other steps
+@pytest.mark.parametrize("seed", [11, 29])
+def test_random_preview_records_match_one_at_a_time(seed):
+    sc = _random_preview_scenario(seed)
+    assert sc.constraints_from > 0 and isinstance(batched_controller(sc.controller_factory, 2), BatchedPreviewPSMPC)
+    seeds = [run_seed(seed, k) for k in range(8)]
+    alone = [sm.simulate(sc, s, keep_trajectory=True) for s in seeds]
+    for B in (3, 8):
+        together = [r for s in range(0, 8, B) for r in simulate_batch(sc, seeds[s:s + B], [True] * len(seeds[s:s + B]))]
+        _same_records(alone, together)
+    total = {k: sum(a.counts[k] for a in alone) for k in alone[0].counts}
+    assert total["fallback"] > 0                                   # S2 failed: the fallback path ran
+    assert total["predict"] > total["fallback"] and total["reset"] > 0   # S2 solved, and S1, at other steps
+    if sc.input_limits is not None:
+        assert sum(a.saturated.sum() for a in alone) > 0           # the plant got clipped inputs
+
+
+# Found by fuzzing: with DAQP's default primal tolerance (10^-6) its answer to a QP depended on where it started (the
+# loop's own last active set one at a time, another loop's in the batched stepper's shared workspace): seed 1209
+# (runs 3-5, t = 10): the scalar path's S2 stopped 9.4e-7 outside a row, 2.9e-5 away from the optimum the batched
+# region gives exactly; seed 290 (runs 6-7, t = 4): an S2 infeasible by 1.4e-7 was "optimal" for the loop's fresh
+# workspace and "infeasible" for the shared one (a fallback more, batched). ParametricQP now asks DAQP for 10^-9
+# (control.qp.PRIMAL_TOL, the regions' tolerance), and both paths agree whatever the start.
+@pytest.mark.parametrize("seed,runs", [(1209, (3, 4, 5)), (290, (6, 7))])
+def test_random_preview_solver_tolerance(seed, runs):
+    sc = _random_preview_scenario(seed)
+    seeds = [run_seed(seed, k) for k in runs]
+    _same_records([sm.simulate(sc, s, keep_trajectory=True) for s in seeds],
+                  simulate_batch(sc, seeds, [True] * len(seeds)))

@@ -69,6 +69,9 @@ def condensed_cost(pred: Prediction, Q, R, S):
     return 2 * 0.5 * (H + H.T), 2 * F, 0.5 * (Y + Y.T)
 
 
+PRIMAL_TOL = 1e-9         # DAQP's primal tolerance in ParametricQP (its default is 1e-6)
+
+
 class ParametricQP:
     """min 0.5 v'Hv + f'v  s.t.  G v <= b (the first ``equalities`` rows: G v = b), with H and G fixed; DAQP
     workspace set up once."""
@@ -78,6 +81,11 @@ class ParametricQP:
         self.G = np.ascontiguousarray(G, dtype=float)
         self.nv = H.shape[0]
         self._model = daqp.Model()
+        # DAQP's default 1e-6 lets its answer depend on the active set it starts from (a row missed by up to 1e-6
+        # is accepted): two controllers at the same parameter, with different histories, could return optima 1e-4
+        # apart, or one "optimal" where the other says infeasible. At the 1e-9 the critical regions are checked to,
+        # the answer is the problem's, whatever the start.
+        self._model.settings = {"primal_tol": PRIMAL_TOL}
         self._lower = np.full(G.shape[0], -INF)
         self._neq = int(equalities)            # the first rows hold with equality: lower = upper
         self._sense = np.zeros(G.shape[0], dtype=np.int32)
@@ -261,7 +269,7 @@ class CriticalRegions:
     it used last. If both conditions hold there, the KKT conditions are met and, H being positive
     definite, the point is the unique optimum: no solver call is needed. Otherwise the solver runs.
 
-    The conditions are checked to 10^-9, tighter than the solver's own 10^-6, so a parameter near
+    The conditions are checked to 10^-9, as tight as the solver's (PRIMAL_TOL), so a parameter near
     a region's boundary goes to the solver. A region depends only on the problem, A and j: one
     store serves every controller built on the same problem, and a hit returns the same numbers
     whichever controller built the region.
