@@ -25,6 +25,7 @@ nav:
       - Your own plant: tutorials/own-plant.md
       - A network: tutorials/network.md
       - A fleet: tutorials/fleet.md
+      - Checking a chance constraint at scale: tutorials/at-scale.md
   - Case files: case-files.md
   - Methods: methods.md
   - API reference:
