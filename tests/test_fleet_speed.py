@@ -11,17 +11,7 @@ from stochmpc.cases import builtin_case
 from stochmpc.cases.runner import run_case
 from stochmpc.control.fleet import SDPCAgent
 from stochmpc.control.fleet.kernels import kkt_search
-
-
-def _same(a, b, rel=1e-9):
-    """Equal structure, counts and flags; numbers to ``rel``."""
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(_same(a[k], b[k], rel) for k in a)
-    if isinstance(a, list):
-        return len(a) == len(b) and all(_same(x, y, rel) for x, y in zip(a, b))
-    if isinstance(a, float) and isinstance(b, float):
-        return a == b or abs(a - b) <= rel * max(1.0, abs(a), abs(b))
-    return a == b
+from test_fleet import _same_document as _same
 
 
 @pytest.mark.parametrize("name, runs", [("fleet-swap-8", 2), ("robots-swap", 3)])

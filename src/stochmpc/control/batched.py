@@ -313,7 +313,9 @@ class BatchedFixedGainPSMPC:
         # then the regions this batch has certified most loops with, a few of them (as the other batched methods):
         # past those a loop's own solve, whose region is then tried on the rest, costs less than products with
         # every region met (hundreds on four-room)
-        for k in sorted(range(len(self._r1)), key=lambda k: -self._hits1[k])[:OTHER_SETS]:
+        others = (sorted(range(len(self._r1)), key=lambda k: -self._hits1[k])[:OTHER_SETS] if not ok.all()
+                  else ())                           # the common case: every loop in its own region, no sort
+        for k in others:
             if ok.all():
                 break
             self._try1(np.flatnonzero(~ok), k, X, cost1, Kx, W1, Q1, ok)
