@@ -127,3 +127,20 @@ def test_the_report_lists_every_row_whose_worst_step_is_above_p(tmp_path):
     write_markdown({"experiments": [], "exceedances": found}, tmp_path / "r.md", "header")
     text = (tmp_path / "r.md").read_text()
     assert "## Steps above p" in text and "3 rows, 2 of them with holds = false." in text
+
+
+def test_intervals_are_scipys_exact_ones_whatever_was_asked_before():
+    # the intervals are cached (a document asks for the same (k, n) at thousands of steps): every value must still
+    # be the one scipy gives for its own (k, n), for integer and effective (non-integer) counts, in any order
+    rng = np.random.default_rng(2)
+    asks = [(int(k), 50) for k in rng.integers(0, 51, size=40)] + [(float(k), 37.5) for k in rng.uniform(0, 37.5, 20)]
+    a = 1 - 0.95
+    for k, n in asks + asks[::-1]:
+        lo, hi = clopper_pearson(k, n)
+        assert lo == (0.0 if k <= 0 else float(stats.beta.ppf(a / 2, k, n - k + 1)))
+        assert hi == (1.0 if k >= n else float(stats.beta.ppf(1 - a / 2, k + 1, n - k)))
+    counts = np.array([0, 0, 3, 0, 3, 7, 0])
+    by_step = step_statistics(counts, 40, p=0.1)["violation_ci95_by_step"]
+    assert by_step == [list(clopper_pearson(int(k), 40)) for k in counts]
+    by_step[2][0] = -1.0                                  # a caller's edit of one step leaves the others alone
+    assert by_step[4][0] == clopper_pearson(3, 40)[0]

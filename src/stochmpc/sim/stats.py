@@ -9,6 +9,8 @@ an interval that is too narrow; the pooled rate here gets an interval clustered 
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from scipy import stats
 
@@ -28,6 +30,13 @@ def clopper_pearson(k: float, n: float, confidence: float = CONFIDENCE) -> tuple
     """
     if n <= 0:
         return (0.0, 1.0)
+    return _clopper_pearson(float(k), float(n), float(confidence))
+
+
+@functools.lru_cache(maxsize=65536)
+def _clopper_pearson(k: float, n: float, confidence: float) -> tuple[float, float]:
+    # cached: a document asks for the same (k, n) thousands of times (every step and row with no violation), and
+    # scipy's beta.ppf costs ~150 us a call
     a = 1 - confidence
     lo = 0.0 if k <= 0 else float(stats.beta.ppf(a / 2, k, n - k + 1))
     hi = 1.0 if k >= n else float(stats.beta.ppf(1 - a / 2, k + 1, n - k))
@@ -38,7 +47,19 @@ def clopper_pearson_lower(k: int, n: int, alpha: float) -> float:
     """One-sided Clopper-Pearson lower bound: P{rate >= bound} >= 1 - alpha."""
     if n <= 0 or k <= 0:
         return 0.0
+    return _clopper_pearson_lower(int(k), int(n), float(alpha))
+
+
+@functools.lru_cache(maxsize=65536)
+def _clopper_pearson_lower(k: int, n: int, alpha: float) -> float:
     return float(stats.beta.ppf(alpha, k, n - k + 1))
+
+
+@functools.lru_cache(maxsize=4096)
+def _degrees_of_freedom_factor(n: int, runs: int, confidence: float) -> float:
+    """(t_{n - 1} / t_{runs - 1})^2 at the two-sided level ``confidence`` (Korn and Graubard's n* factor)."""
+    q = 1 - (1 - confidence) / 2
+    return float((stats.t.ppf(q, n - 1) / stats.t.ppf(q, runs - 1)) ** 2)
 
 
 def clustered_interval(total: int, total_sq: int, runs: int, steps_per_run: int,
@@ -76,8 +97,7 @@ def clustered_interval(total: int, total_sq: int, runs: int, steps_per_run: int,
         deff = 1.0            # no violation (or all) observed: the design effect cannot be estimated
     n_eff = n / deff
     if runs > 1 and n > 1:
-        q = 1 - (1 - confidence) / 2
-        n_eff *= (stats.t.ppf(q, n - 1) / stats.t.ppf(q, runs - 1)) ** 2
+        n_eff *= _degrees_of_freedom_factor(int(n), int(runs), float(confidence))
     return clopper_pearson(rate * n_eff, n_eff, confidence)
 
 
@@ -104,7 +124,9 @@ def step_statistics(counts_by_step: np.ndarray, runs: int, p: float, first: int 
         earliest on a tie; None when no step is counted) and ``holds`` (see :data:`HOLDS_METHOD`; None when no step is counted).
     """
     counts = np.asarray(counts_by_step, dtype=np.int64)
-    by_step = [list(clopper_pearson(int(k), runs, confidence)) for k in counts]
+    # one interval per distinct count: a fleet's rows x steps hold a handful of distinct counts, mostly 0
+    known = {k: clopper_pearson(k, runs, confidence) for k in np.unique(counts).tolist()}
+    by_step = [list(known[k]) for k in counts.tolist()]
     counted = counts[first:]
     if counted.size == 0 or runs == 0:
         return {"violation_ci95_by_step": by_step, "worst_step": None, "holds": None}
