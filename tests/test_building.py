@@ -165,3 +165,14 @@ def test_tradeoff_front_excludes_dominated_points_and_nominal():
     assert m["mean"] == pytest.approx(((3 - 3) + (3 - 4)) / 2) and m["runs"] == 2
     assert "ifsmpc p=0.1" not in margins            # 106 kWh: outside the front's energy range
     assert [p[2] for p in non_dominated_front([(1, 2, "a"), (2, 1, "b"), (2, 2, "c"), (1, 2, "d")])] == ["a", "d", "b"]
+    # the report's findings are this sweep's own numbers, not a text measured once
+    from stochmpc.experiments.building import tradeoff_findings
+
+    text = tradeoff_findings(points, dominated, margins, {"ifsmpc p=0.1": 0.025, "psmpc-fixed p=0.1": 0.0})
+    # ifsmpc (105, 107 kWh; 3, 3 K h) against robust w=1 (104, 106; 2, 2): -1 kWh and -1 K h in both runs
+    assert ("* ifsmpc p=0.1 is dominated by robust w=1: robust w=1 minus ifsmpc p=0.1 is -1 kWh [-1, -1] and -1 K h "
+            "[-1, -1]; dominated run by run in 2 of 2 runs.") in text
+    assert "* psmpc-fixed p=0.1 is dominated by no point of the sweep." in text
+    assert ("* psmpc-fixed p=0.1 lies -0.5 K h [-6.85, 5.85] from robust MPC's front at its energy (below it in 1 of 2 "
+            "runs).") in text
+    assert text.endswith("Asked beyond the heaters' range (fraction of heater-steps): ifsmpc p=0.1 0.025.")

@@ -177,33 +177,47 @@ def _knobs(method: str, quick: bool):
     return [values[1], values[2], values[4]] if quick else list(values)
 
 
-TRADEOFF_FINDINGS = (
-    "\nFindings, measured on 6 paired runs x 4 days (the heaters' range applied by the simulator; not yet rerun on the full "
-    "12.9 days; intervals: t over the 6 runs of the paired differences):\n"
-    "* Nominal MPC is dominated by robust w = 0.5 in all 6 paired runs: -0.96 kWh [-1.24, -0.68] and -1.40 K h "
-    "[-1.47, -1.33]. Drawn as the front's w = 0 end it lifted the front at low energies: p-SMPC's margin at p = 0.1 "
-    "was -1.80 K h that way; against the non-dominated front (w = 0.5, 1, 1.5, 2) it is -0.40 K h [-0.75, -0.05] "
-    "(below in 5 of 6 runs), and at p = 0.05 -0.44 [-0.71, -0.17] (5 of 6). At p >= 0.2 p-SMPC uses less energy "
-    "than any robust point (509-512 kWh against 513 for w = 0.5), outside the front's range: no margin is claimed "
-    "there, but no point dominates them. No p-SMPC point is dominated; p = 0.05 dominates robust w = 1 (4 of 6 runs "
-    "run-wise; -0.30 kWh [-0.80, 0.19], -0.36 K h [-0.60, -0.12]).\n"
-    "* t-SMPC is dominated at every p by a robust point (w = 2 at p = 0.05, w = 1.5 at 0.1-0.3, w = 1 at 0.4); at "
-    "p = 0.1, 0.2 and 0.4 in all 6 runs (p = 0.1: -2.8 kWh [-3.3, -2.3], -0.058 K h [-0.071, -0.044]). Its margin above "
-    "the front grows with p: +0.24 K h [0.17, 0.31] at p = 0.1 to +1.75 [1.65, 1.84] at 0.4. Its p sets only the first "
-    "predicted step's tightening; later steps keep worst-case margins for |w| <= 2 (4.4).\n"
-    "* av-SMPC is dominated at every p, by robust w = 2 (p <= 0.1), by t-SMPC p = 0.2 (p = 0.2, 0.3) or robust "
-    "w = 1.5 (p = 0.4); inside the front's range it is +0.90 K h [0.64, 1.15] above it at p = 0.2 and +6.0 [5.2, 6.8] "
-    "at p = 0.4.\n"
-    "* ifsmpc is dominated at every p (by t-SMPC p = 0.05 at p = 0.1, 0.2, robust w = 2 at p = 0.05, 0.3, t-SMPC p = 0.3 "
-    "at 0.4); its frequency stays below p at every point (its guarantee), but at p = 0.4 it is +2.7 K h [1.3, 4.0] "
-    "above the front. It is the one method whose asked input leaves the heaters' range by more than round-off "
-    "(2.5 % of heater-steps, up to 0.10 kW, on 2 runs x 3 days with saturate = false; heater 2, 3 kW, most: 4.2 %): "
-    "the indirect feedback corrects a realised error with the fixed gain K alone, and K ignores the limits. The "
-    "'tube-gain check' rows (2 runs x 2 days here): with a stiffer K (gain_R from 0.3 to 0.1 and 0.03, p = 0.2) "
-    "ifsmpc's violations get shallower (mean depth 0.036, 0.028, 0.024 K).\n"
-    "* The 'heater-steps with the input clipped' rows count a step when the asked input leaves the range by more "
-    "than 1e-9 (relative): an optimiser's u = -1e-14 at the 'off' bound is round-off and not counted. p-SMPC, "
-    "t-SMPC, av-SMPC, robust and nominal MPC asked beyond a limit at no step of the check above.")
+TRADEOFF_WHY = (
+    "\nWhy, where the rows show it (properties of the methods, not measurements): t-SMPC's p sets only the first "
+    "predicted step's tightening, later steps keep worst-case margins for |w| <= 2 (4.4), so its margin above the front "
+    "grows with p; ifsmpc corrects a realised error with the fixed gain K alone, and K ignores the heaters' range, so its "
+    "asked input can leave that range; its violation frequency is what its guarantee bounds, not "
+    "their depth (the 'tube-gain check' rows: a stiffer K, gain_R from 0.3 to 0.03 at p = 0.2).")
+
+
+def _ci_text(ci) -> str:
+    return "[n/a]" if ci is None or any(np.isnan(ci)) else f"[{ci[0]:.3g}, {ci[1]:.3g}]"
+
+
+def tradeoff_findings(points: dict, dominated: dict, margins: dict, clipped: dict) -> str:
+    """The findings of this sweep, from its own numbers: every dominated point with the paired differences to the
+    point nearest in energy that dominates it (t-intervals over the runs, and in how many runs the domination holds
+    run by run), every stochastic point's margin to robust MPC's front, and the methods that asked for inputs beyond
+    the heaters' range.
+
+    ``points``, ``dominated`` and ``margins`` as :func:`dominance_and_margins` takes and returns them; ``clipped``:
+    {label: fraction of heater-steps whose asked input left the range}.
+    """
+    lines = []
+    for label, (method, _knob, e, kh) in points.items():
+        if label not in dominated:
+            if method not in ("robust", "nominal"):
+                lines.append(f"* {label} is dominated by no point of the sweep.")
+            continue
+        by = dominated[label][0]
+        de, dk = points[by][2] - e, points[by][3] - kh
+        both = int(np.sum((de <= 0) & (dk <= 0) & ((de < 0) | (dk < 0))))
+        lines.append(f"* {label} is dominated by {by}: {by} minus {label} is {de.mean():.3g} kWh {_ci_text(_t_interval(de))} "
+                     f"and {dk.mean():.3g} K h {_ci_text(_t_interval(dk))}; dominated run by run in {both} of {de.size} runs.")
+    for label, mg in margins.items():
+        lines.append(f"* {label} lies {mg['mean']:+.3g} K h {_ci_text(mg['ci95'])} from robust MPC's front at its energy "
+                     f"(below it in {mg['runs_below']} of {mg['runs']} runs).")
+    over = {k: v for k, v in clipped.items() if v}
+    lines.append("* Asked beyond the heaters' range (fraction of heater-steps): " + (
+        ", ".join(f"{k} {v:.3g}" for k, v in over.items()) if over else "no point, at any step") + ".")
+    return "\nFindings of this run (computed from the rows above; intervals: t over the paired runs):\n" + "\n".join(lines)
+
+
 TRADEOFF_RUNS = (6, 2)                              # paired runs per point (full, quick): identical draws at every point
 GAIN_CHECK_RUNS, GAIN_CHECK_DAYS = (6, 2), (5.0, 1.0)   # the tube-gain check (full, quick)
 TRADEOFF_QUICK_DAYS = 2.0                           # the quick variant's sweep (full: TRADEOFF_DAYS)
@@ -351,6 +365,7 @@ def exp_building_tradeoff(ctx: Context) -> dict:
             pts.append((float(e_runs.mean()), float(kh_runs.mean()), knob))
         fronts[method] = pts
     dominated, front, margins = dominance_and_margins(points)
+    clipped = {}
     for label, (method, knob, e_runs, kh_runs) in points.items():
         d = docs[label]
         b = d["building"]
@@ -371,8 +386,8 @@ def exp_building_tradeoff(ctx: Context) -> dict:
         rows.append(row("fallback or infeasible steps", d["fallback_steps"] + d["infeasible_steps"], None,
                         method=method, **key))
         sat = d.get("saturated_steps")
-        rows.append(row("heater-steps with the input clipped to the heaters' range (fraction)",
-                        sum(sat) / (e["runs"] * d["steps"] * len(sat)) if sat is not None else None, None,
+        clipped[label] = sum(sat) / (e["runs"] * d["steps"] * len(sat)) if sat is not None else None
+        rows.append(row("heater-steps with the input clipped to the heaters' range (fraction)", clipped[label], None,
                         method=method, per_heater=b.get("saturated_step_fraction"), **key))
         if label in dominated:
             # the evidence, run by run on the paired draws: dominating minus dominated
@@ -449,7 +464,7 @@ def exp_building_tradeoff(ctx: Context) -> dict:
              "the weather), with a t-interval over the runs; it is given for every stochastic point inside the "
              "front's energy range. The 'superseded' rows repeat the old construction (nominal as the w = 0 end) "
              f"for comparison only.\nDominated in this run: {summary}. Front: {front_text or 'fewer than two points'}."
-             f"{TRADEOFF_FINDINGS if not ctx.quick else ''}")
+             f"{tradeoff_findings(points, dominated, margins, clipped)}{TRADEOFF_WHY}")
     return experiment("building-tradeoff", "Building: the energy-comfort trade-off of every method (beyond §4.3)",
                       rows, ["building-tradeoff.png"], notes)
 
