@@ -162,3 +162,29 @@ def test_sparse_formulation_with_a_preview_matches_the_dense_one():
         U = [r.result.records[0].u for r in docs]
         X = [r.result.records[0].x for r in docs]
         assert np.abs(U[0] - U[1]).max() < tol and np.abs(X[0] - X[1]).max() < tol
+
+
+def test_controllers_of_one_design_share_the_sdp_and_give_a_fresh_ones_numbers(double_integrator):
+    """psmpc's S2 SDP is built and compiled once per design (not per run). A controller on a design whose SDP
+    others have solved at other states steps exactly as one on a copy of the design (its own, fresh SDP)."""
+    import dataclasses
+
+    system, noise, cons = double_integrator
+    d = design_psmpc(system, noise, cons, 1e-3, 1.0, 6, variant="optimised", tightening="cantelli")
+    used = OptimisedGainPSMPC(d)
+    used.use_closed_form = False                       # every S2 through the SDP
+    x = np.array([-3.0, 2.5, -0.2, 0.3])
+    for _ in range(4):
+        x = system.step(x, used.step(x), np.array([0.3, -0.2]))
+    shared, fresh = OptimisedGainPSMPC(d), OptimisedGainPSMPC(dataclasses.replace(d))
+    assert shared._sdp is used._sdp and fresh._sdp is not used._sdp
+    rng = np.random.default_rng(7)
+    x = np.array([4.2, -2.9, 0.4, -0.3])
+    for c in (shared, fresh):
+        c.use_closed_form = False
+    for _ in range(6):
+        u_shared, u_fresh = shared.step(x), fresh.step(x)
+        np.testing.assert_array_equal(u_shared, u_fresh)
+        assert shared.info.strategy == fresh.info.strategy and shared.info.cost == fresh.info.cost
+        x = system.step(x, u_shared, noise.sample(rng, 1)[0])
+    assert shared.counts == fresh.counts and shared.counts["sdp"] > 0

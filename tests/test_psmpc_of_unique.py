@@ -84,7 +84,11 @@ def test_fast_path_without_the_direct_solve_falls_back_to_cvxpy(of_case, monkeyp
     """If cvxpy's internals are not what the direct path expects, the same problem goes through solve_compiled."""
     monkeypatch.setattr(of.OptimisedOutputFeedbackPSMPC, "_compile_direct",
                         lambda self, prob: prob.update(direct=False))
-    fallback, ref = _controller(of_case), _controller(of_case, "reference")
+    case, design, _ = of_case
+    own = dataclasses.replace(design)          # a design no controller has built its problems for yet
+    fallback = of.OptimisedOutputFeedbackPSMPC(own, case.simulation.x0)
+    assert all(p["direct"] is False for p in fallback._problems.values())
+    ref = _controller(of_case, "reference")
     x0 = np.array([3.0, -1.0])
     a = fallback._solve(x0, fallback._S11_pred, ZERO, 0, "reset")
     b = ref._solve(x0, ref._S11_pred, ZERO, 0, "reset")
@@ -156,3 +160,26 @@ def test_closed_loop_statistics_within_todays_intervals(of_case):
         assert row["violation_rate"] <= LEGACY_VIOLATION_CI[1]                 # ours inside today's interval
     lo, hi = LEGACY_COST_CI
     assert lo <= float(np.mean(res.cost)) <= hi
+
+
+def test_controllers_of_one_design_share_the_sdps_and_give_a_fresh_ones_numbers(of_case):
+    """The two SDPs are built and compiled once per design (not per run): a controller whose problems other
+    controllers have solved at other states steps exactly as one on a copy of the design (its own problems)."""
+    case, design, scenario = of_case
+    used = _controller(of_case)
+    w, v, _ = noise_sequences(scenario, np.random.SeedSequence(11))
+    x = case.simulation.x0 + np.array([0.7, -0.4])
+    for t in range(3):
+        x = scenario.system.step(x, used.step(design.C @ x + v[t]), w[t])
+    shared = _controller(of_case)
+    fresh = of.OptimisedOutputFeedbackPSMPC(dataclasses.replace(design), case.simulation.x0)
+    assert shared._problems is used._problems and fresh._problems is not used._problems
+    w, v, _ = noise_sequences(scenario, np.random.SeedSequence(12))
+    x = case.simulation.x0.copy()
+    for t in range(5):
+        y = design.C @ x + v[t]
+        u_shared, u_fresh = shared.step(y), fresh.step(y)
+        np.testing.assert_array_equal(u_shared, u_fresh)
+        assert shared.info.strategy == fresh.info.strategy and shared.sdp_solves == fresh.sdp_solves
+        x = scenario.system.step(x, u_shared, w[t])
+    assert shared.sdp_solves > 0

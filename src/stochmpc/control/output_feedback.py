@@ -12,6 +12,7 @@ chosen by the same sequential procedure. The control law is (5.5), u = u_bar + K
 from __future__ import annotations
 
 import functools
+import threading
 import warnings
 
 import numpy as np
@@ -19,7 +20,7 @@ from numpy.typing import ArrayLike
 
 from .._checks import InputError, as_state, as_vector
 from ..design.output_feedback import OutputFeedbackDesign
-from .base import StepInfo
+from .base import StepInfo, adopt_offline
 from .psmpc import FixedGainPSMPC, solve_compiled
 
 
@@ -188,11 +189,17 @@ class OptimisedOutputFeedbackPSMPC:
         Wbar = s2 * d.C @ d.P_estimation @ (s2 * d.C).T + 2.0 * d.V
         self._M_stationary = Zbar @ Wbar @ Zbar.T
         self._scale = self._scales()
+        # the two SDPs once per design, solver path and thread, not once per run (about 0.5 s each time): every
+        # solve puts every parameter and Clarabel starts cold, so a run's numbers do not depend on the runs before
+        key = repr((solver, REGULARISER, self.SOLVER_OPTIONS, self.RETRY_OPTIONS, threading.get_ident()))
+        adopt_offline(self, f"psmpc-of-sdp-{key}", self._build_problems)
+        self.reset()
+
+    def _build_problems(self) -> None:
         self._problems = {s: self._build(s) for s in ("reset", "predict")}
-        if solver == "fast":
+        if self.solver == "fast":
             for prob in self._problems.values():
                 self._compile_direct(prob)            # at construction: no compile inside a step
-        self.reset()
 
     def _scales(self) -> dict:
         """Typical magnitudes of the SDP's variables, from the design (all 1 on the ``legacy`` path).

@@ -27,6 +27,7 @@ with parameters x_bar_{t|t-1}, X_{t|t-1}.
 
 from __future__ import annotations
 
+import threading
 import warnings
 from dataclasses import dataclass
 
@@ -749,7 +750,10 @@ class OptimisedGainPSMPC(_PSMPCBase):
         if preview is not None:
             raise InputError("preview", "psmpc (optimised gains) does not take a preview; use psmpc-fixed")
         super().__init__(design, constraints_from, None, reset_policy)
-        self._build_sdp()
+        # one SDP per design (and thread): building it costs ~0.1 s and cvxpy's compilation on its first solve
+        # ~0.4 s, once per run before; every solve sets all three parameters and Clarabel starts cold, so a
+        # run's numbers do not depend on which runs used the problem before it
+        adopt_offline(self, f"psmpc-sdp-{threading.get_ident()}", self._build_sdp)
         H, F, _ = self._mean_cost_in_ubar()
         self._free_mean = -np.linalg.solve(H, F)              # unconstrained argmin of J_m: u = L x_bar_0
         self.counts = {"sdp": 0, "closed_form": 0}
