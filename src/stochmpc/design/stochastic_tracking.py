@@ -194,6 +194,7 @@ def design_dpsmpc_tracking(robots, *, N: int = 10, Q=1.0, R=1.0, T=100.0, tighte
     centres = np.array([np.asarray(c, dtype=float).reshape(2) for c, _ in obstacles]).reshape(-1, 2)
     radii = np.array([float(r) for _, r in obstacles])
     agents = []
+    gains: dict = {}
     for i, rb in enumerate(robots):
         A, B, C = (np.asarray(rb[k], dtype=float) for k in ("A", "B", "C"))
         n, m = B.shape
@@ -201,11 +202,15 @@ def design_dpsmpc_tracking(robots, *, N: int = 10, Q=1.0, R=1.0, T=100.0, tighte
         Qi = weight_matrix("controller.Q", Q[i] if isinstance(Q, (list, tuple)) else Q, n, definite=True)
         Ri = weight_matrix("controller.R", R[i] if isinstance(R, (list, tuple)) else R, m, definite=True)
         Ti = weight_matrix("controller.T", T[i] if isinstance(T, (list, tuple)) else T, C.shape[0], definite=True)
-        Pr = sla.solve_discrete_are(A, B, Qi, Ri)
-        K = -np.linalg.solve(Ri + B.T @ Pr @ B, B.T @ Pr @ A)
-        F = A + B @ K
-        P = sla.solve_discrete_lyapunov(F.T, Qi + K.T @ Ri @ K)                  # (8.12)
-        Xbar = sla.solve_discrete_lyapunov(F, scale * W)                          # (8.14)
+        key = b"".join(np.ascontiguousarray(M).tobytes() + str(M.shape).encode() for M in (A, B, Qi, Ri, W))
+        if key not in gains:          # a fleet of identical robots: one Riccati and two Lyapunov solves, not M
+            Pr = sla.solve_discrete_are(A, B, Qi, Ri)
+            K = -np.linalg.solve(Ri + B.T @ Pr @ B, B.T @ Pr @ A)
+            F = A + B @ K
+            P = sla.solve_discrete_lyapunov(F.T, Qi + K.T @ Ri @ K)              # (8.12)
+            Xbar = sla.solve_discrete_lyapunov(F, scale * W)                      # (8.14)
+            gains[key] = (K, P, Xbar)
+        K, P, Xbar = gains[key]
         Mx, Mu = tracking_matrix(A, B, C, f"{where}[{i}]")
         fi = [_f(tightening, p, f"{where}[{i}].p_input") for p in rb.get("p_input", [])]
         fs = [_f(tightening, p, f"{where}[{i}].p_state") for p in rb.get("p_state", [])]
