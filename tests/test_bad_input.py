@@ -247,3 +247,21 @@ def test_a_closed_pipe_ends_quietly_with_the_sigpipe_status():
                          executable="/bin/bash", capture_output=True, text=True, timeout=120)
     assert out.stdout.splitlines()[-1] == "status 141", out
     assert out.stderr == "", out.stderr
+
+
+@pytest.mark.parametrize("name, old, new, where, start", [
+    # checked with the case, whatever method runs (psmpc-fixed uses neither)
+    ("academic", "scenario_confidence = 1e-6", "scenario_confidence = 2.0", "controller.scenario_confidence",
+     "must lie in (0, 1), got 2"),
+    ("building", "av_forgetting = 0.85", "av_forgetting = 2.0", "controller.av_forgetting", "must lie in (0, 1], got 2"),
+    # a second row of the same name: tables and the CSV tell rows apart by name
+    ("mass-spring-damper", "b = 0.3\np = 0.1\n", "b = 0.3\np = 0.1\nname = \"overshoot\"\n\n[[constraints]]\n"
+     "kind = \"state\"\na = [-1.0, 0.0]\nb = 0.4\np = 0.1\nname = \"overshoot\"\n", "constraints[1].name",
+     "a second row named 'overshoot' (as constraints[0]); give the rows distinct names"),
+    ("robots-swap", 'name = "r2"', 'name = "r1"', "robots.fleet[1].name", "duplicate agent name 'r1'"),
+    ("academic", "constraints_from = 1", "constraints_from = 1000", "simulation.constraints_from",
+     "1000 leaves none of the run's 3 steps to count"),
+])
+def test_case_fields_are_checked_whatever_the_method(tmp_path, name, old, new, where, start):
+    line = refused(edited(tmp_path, name, old, new), where=where)
+    assert line.startswith(f"error: {where}: {start}"), line

@@ -226,3 +226,51 @@ def test_building_table_is_validated(tmp_path, capsys):
     path.write_text(text)
     assert main(["run", str(path), "--quiet"]) == 2
     assert capsys.readouterr().err.strip().startswith("error: building.days: the weather excerpt holds 14 days")
+
+
+FAST_RUN = ["--runs", "2", "--steps", "3", "--quiet", "--workers", "1"]
+
+
+@pytest.mark.parametrize("argv, line", [
+    (["compare", "academic", "--methods", ""], "error: --methods: names no method (''); see stochmpc methods"),
+    (["compare", "academic", "--methods", " , "], "error: --methods: names no method (' , '); see stochmpc methods"),
+    (["compare", "academic", "--methods", "psmpc-fixed,nominal,psmpc-fixed"],
+     "error: --methods: names psmpc-fixed twice"),
+    (["run", "academic", "--method", ""], "error: --method: is empty; see stochmpc methods"),
+    (["compare", "academic", "--methods", "psmpc-fixed,nominal", "--batch", "0"], "error: --batch: must be >= 1, got 0"),
+    (["run", "academic", "--csv", ""], "error: --csv: is an empty path; give the file to write"),
+    (["run", "academic", "--plot", "{tmp}/x.out"], "error: --plot: unknown image format 'out'; one of "),
+    (["run", "academic", "--plot", "{tmp}"], "error: --plot: {tmp} is a directory; give the file to write in it"),
+    (["run", "academic", "--save-trajectories", "{tmp}"],
+     "error: --save-trajectories: {tmp} is a directory; give the file to write in it"),
+    (["run", "academic", "--json", "{tmp}/file/r.json"], "error: --json: cannot write {tmp}/file/r.json ("),
+    (["run", "robots-swap", "--animate", "{tmp}/a.xyz"],
+     "error: --animate: writes .gif (or .mp4 where ffmpeg is installed), not '.xyz'"),
+    (["run", "academic", "--scheduler", "notanaddress"], "error: --scheduler: cannot connect to notanaddress ("),
+    (["compare", "academic", "--methods", "psmpc-fixed,nominal", "--steps", "1"],
+     "error: simulation.constraints_from: 1 leaves none of the run's 1 steps to count"),
+])
+def test_bad_options_are_refused_once_before_any_run(tmp_path, capsys, argv, line):
+    """A bad option is one line naming it, exit 2, before a case is designed: once, even for several methods."""
+    (tmp_path / "file").write_text("a file, not a directory")
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    code = main(argv + (FAST_RUN if "--steps" not in argv else ["--runs", "2", "--quiet", "--workers", "1"]))
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert err.strip().startswith(line.replace("{tmp}", str(tmp_path))), err
+
+
+@pytest.mark.parametrize("argv, line", [
+    (["reproduce", "--quick", "--quiet", "--workers", "0", "fig-2.1"], "error: --workers: must be >= 1, got 0"),
+    (["reproduce", "--quick", "--quiet", "--out", "", "fig-2.1"],
+     "error: --out: is an empty path; give the report's directory"),
+    (["reproduce", "--quick", "--quiet", "--out", "{tmp}/file", "fig-2.1"],
+     "error: --out: cannot make the directory {tmp}/file ("),
+    (["bench", "--quick", "--parts", "latency", "--json", "{tmp}"],
+     "error: --json: {tmp} is a directory; give the file to write in it"),
+])
+def test_reproduce_and_bench_refuse_bad_outputs_before_measuring(tmp_path, capsys, argv, line):
+    (tmp_path / "file").write_text("a file, not a directory")
+    code = main([a.replace("{tmp}", str(tmp_path)) for a in argv])
+    err = capsys.readouterr().err
+    assert code == 2 and err.strip().startswith(line.replace("{tmp}", str(tmp_path))), err

@@ -90,7 +90,8 @@ def _parser() -> argparse.ArgumentParser:
                                             "[controller] method)")
         else:
             q.add_argument("--methods", required=True, metavar="M1,M2,...",
-                           help="comma-separated methods (stochmpc methods), each on the same noise draws (required)")
+                           help="comma-separated methods (stochmpc methods), each named once and run on the same noise "
+                                "draws; empty entries are skipped (required)")
         q.add_argument("--runs", type=int, metavar="R",
                        help="independent closed-loop runs (default: the case's [simulation] runs)")
         q.add_argument("--steps", type=int, metavar="T",
@@ -154,7 +155,7 @@ def _executor(address):
         raise InputError("--scheduler", "needs Dask distributed (pip install 'stochmpc[dask]')") from None
     try:
         return Client(address, timeout="10s")
-    except (OSError, TimeoutError) as err:
+    except (OSError, TimeoutError, ValueError) as err:     # ValueError: not an address (no port, bad scheme)
         raise InputError("--scheduler", f"cannot connect to {address} ({err})") from None
 
 
@@ -217,10 +218,66 @@ def _cmd_methods(args) -> None:
         print(f"{m.name:15s} {m.section:22s} {m.assumptions}")
 
 
+OUTPUTS = (("json", "--json"), ("csv", "--csv"), ("plot", "--plot"), ("save_trajectories", "--save-trajectories"),
+           ("animate", "--animate"))
+ANIMATION_SUFFIXES = ("", ".gif", ".mp4")
+
+
+def _output_path(option: str, value) -> Path | None:
+    """An output file the user named, refused before any computation when it cannot be one: an empty path, a
+    directory, a parent that is a file or cannot be created."""
+    if value is None:
+        return None
+    if not str(value).strip():
+        raise InputError(option, "is an empty path; give the file to write")
+    path = Path(value)
+    if path.is_dir():
+        raise InputError(option, f"{value} is a directory; give the file to write in it")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(option, f"cannot write {value} ({err.strerror or err})") from None
+    return path
+
+
+def _check_run_options(args, methods: list) -> None:
+    """``run``/``compare``: every option checked once, before the case is built or a method runs (a refusal of
+    ``compare`` would otherwise be said once per method)."""
+    from ._checks import MAX_RUNS, MAX_STEPS, as_int
+
+    if args.command == "compare":
+        if not methods:
+            raise InputError("--methods", f"names no method ({args.methods!r}); see stochmpc methods")
+        twice = [m for i, m in enumerate(methods) if m in methods[:i]]
+        if twice:
+            raise InputError("--methods", f"names {twice[0]} twice")
+    elif args.method is not None and not str(args.method).strip():
+        raise InputError("--method", "is empty; see stochmpc methods")
+    for name, bounds in (("runs", (1, MAX_RUNS)), ("steps", (1, MAX_STEPS)), ("batch", (1, None)),
+                         ("workers", (1, None)), ("seed", (0, None))):
+        value = getattr(args, name)
+        if value is not None:
+            as_int(f"--{name}", value, minimum=bounds[0], maximum=bounds[1])
+    for attr, option in OUTPUTS:
+        _output_path(option, getattr(args, attr))
+    if args.plot:
+        suffix = Path(args.plot).suffix.lower().lstrip(".")
+        if suffix:
+            from matplotlib.figure import Figure
+
+            formats = Figure().canvas.get_supported_filetypes()
+            if suffix not in formats:
+                raise InputError("--plot", f"unknown image format {suffix!r}; one of {', '.join(sorted(formats))}")
+    if args.animate and Path(args.animate).suffix.lower() not in ANIMATION_SUFFIXES:
+        raise InputError("--animate", f"writes .gif (or .mp4 where ffmpeg is installed), not "
+                         f"{Path(args.animate).suffix!r}")
+
+
 def _run_like(args, methods: list[str]) -> None:
     from .cases import get_method, resolve_case
     from .cases.runner import run_case
 
+    _check_run_options(args, methods)
     for m in methods:
         get_method(m, "--methods" if args.command == "compare" else "--method")
     case = resolve_case(args.case)
@@ -232,8 +289,6 @@ def _run_like(args, methods: list[str]) -> None:
             raise InputError("--agents-on-dask", f"case {case.name!r} is not a network case: it has no agents")
         actors, cluster = _actor_client(args.scheduler)
     executor = None if actors is not None else _executor(args.scheduler)
-    if args.workers is not None and args.workers < 1:
-        raise InputError("--workers", f"must be >= 1, got {args.workers}")
     keep = 10**9 if args.save_trajectories else (100 if args.plot else (1 if args.animate else 0))
     runs, skipped = [], []
     import time
@@ -254,8 +309,8 @@ def _run_like(args, methods: list[str]) -> None:
                     raise
                 skipped.append({"method": m, "field": err.where, "reason": err.what})
                 if not runs and len(skipped) == len(methods):       # every method failed: every reason
-                    if len(skipped) == 1:
-                        raise
+                    if len({(k["field"], k["reason"]) for k in skipped}) == 1:
+                        raise                                       # one reason, whatever the method: said once
                     raise _Refusals([(s["field"], f"{s['method']}: {s['reason']}") for s in skipped]) from None
     finally:
         if executor is not None:
@@ -299,7 +354,10 @@ def _run_like(args, methods: list[str]) -> None:
     if args.animate:
         from .report.animate import animate_robots
 
-        written = animate_robots(runs[0].result.records[0], runs[0].result.scenario, args.animate)
+        try:
+            written = animate_robots(runs[0].result.records[0], runs[0].result.scenario, args.animate)
+        except OSError as err:
+            raise InputError("--animate", f"cannot write {args.animate} ({err.strerror or err})") from None
         print(f"animation: {written}")
     if args.plot:
         from .report import plot_runs
@@ -307,7 +365,10 @@ def _run_like(args, methods: list[str]) -> None:
         path = Path(args.plot)
         for r in runs:
             target = path if len(runs) == 1 else path.with_name(f"{path.stem}-{r.method}{path.suffix}")
-            plot_runs(r, target)
+            try:
+                plot_runs(r, target)
+            except OSError as err:
+                raise InputError("--plot", f"cannot write {target} ({err.strerror or err})") from None
 
 
 def _save_trajectories(path, runs) -> None:
@@ -455,6 +516,14 @@ def _cmd_reproduce(args) -> None:
     for i in args.experiments:          # refused before a scheduler is asked for
         if i not in EXPERIMENTS:
             raise InputError("EXPERIMENT", f"unknown experiment {i!r} (stochmpc reproduce --list)")
+    if args.workers is not None and args.workers < 1:
+        raise InputError("--workers", f"must be >= 1, got {args.workers}")
+    if not str(args.out).strip():
+        raise InputError("--out", "is an empty path; give the report's directory")
+    try:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError("--out", f"cannot make the directory {args.out} ({err.strerror or err})") from None
     executor = _executor(args.scheduler)
     try:
         report = reproduce(args.experiments, quick=args.quick, out=args.out, workers=args.workers,
@@ -475,6 +544,7 @@ def _cmd_bench(args) -> None:
         if unknown or not parts:
             raise InputError("--parts", f"unknown section {unknown[0]!r}; one of {', '.join(BENCH_PARTS)}" if unknown
                              else "names no section")
+    _output_path("--json", args.json)
     run_bench(args.json, quick=args.quick, parts=parts)
 
 
@@ -499,7 +569,7 @@ def main(argv=None) -> int:
 
 def _main(args) -> int:
     try:
-        if args.command == "run" and not args.method:
+        if args.command == "run" and args.method is None:
             from .cases import resolve_case
 
             args.method = resolve_case(args.case).controller.method

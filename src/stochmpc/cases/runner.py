@@ -166,6 +166,10 @@ def scenario_for(case: Case, method: str, steps: int | None = None, actors=None)
     case = case.for_method(method)
     sim = case.simulation
     steps = sim.steps if steps is None else as_int("--steps", steps, minimum=1, maximum=MAX_STEPS)
+    if sim.constraints_from and sim.constraints_from >= steps:
+        # no step would be counted: every rate NaN, every row's verdict empty
+        raise InputError("simulation.constraints_from", f"{sim.constraints_from} leaves none of the run's {steps} steps "
+                         "to count (state rows are counted from this step on); it must be below the steps")
     if (case.tracking is None) != (m.family not in ("tracking", "fleet")):
         raise InputError("--method", f"{method} does not run on case {case.name!r}: tracking cases ([tracking], "
                          "[robots]) are run by dpc or dpsmpc-tracking, and those run only on them")

@@ -337,6 +337,11 @@ def _parse_constraints(items, system: LinearSystem, prefix: str = "constraints",
                     raise InputError("upper", "the box has no finite bound")
         except InputError as err:
             raise InputError(f"{where}.{err.where}", err.what) from None
+        for c in cons:              # tables, the CSV and the report tell rows apart by their names
+            if any(o.name == c.name for o in out):
+                first = source[[o.name for o in out].index(c.name)]
+                raise InputError(f"{where}.name" if "name" in t else where,
+                                 f"a second row named {c.name!r} (as {prefix}[{first}]); give the rows distinct names")
         out += cons
         source += [i] * len(cons)
         if hard_out is not None:
@@ -374,8 +379,7 @@ def _parse_controller(t: dict, system: LinearSystem) -> ControllerSpec:
         input_bounds=_input_bounds(t.get("input_bounds", "probabilistic")),
         disturbance_bound=(as_scalar("controller.disturbance_bound", t["disturbance_bound"], nonnegative=True)
                            if "disturbance_bound" in t else None),
-        scenario_confidence=as_scalar("controller.scenario_confidence", t.get("scenario_confidence", 1e-6),
-                                      positive=True),
+        scenario_confidence=_open_unit("controller.scenario_confidence", t.get("scenario_confidence", 1e-6)),
         removed_samples=as_int("controller.removed_samples", t.get("removed_samples", 0), minimum=0, maximum=MAX_RUNS),
         terminal_inputs=_boolean("controller.terminal_inputs", t.get("terminal_inputs", True)),
         tube_inputs=_choice("controller.tube_inputs", t.get("tube_inputs", "robust"), ("robust", "chance", "ignore")),
@@ -384,7 +388,7 @@ def _parse_controller(t: dict, system: LinearSystem) -> ControllerSpec:
         av_loss=_choice("controller.av_loss", t.get("av_loss", "indicator"), ("indicator", "hinge")),
         av_floor=as_scalar("controller.av_floor", t["av_floor"], positive=True) if "av_floor" in t else None,
         av_cap=as_scalar("controller.av_cap", t.get("av_cap", 1.0), positive=True),
-        av_forgetting=as_scalar("controller.av_forgetting", t.get("av_forgetting", 1.0), positive=True),
+        av_forgetting=_open_unit("controller.av_forgetting", t.get("av_forgetting", 1.0), closed_above=True),
         av_max_relaxed=(as_int("controller.av_max_relaxed", t["av_max_relaxed"], minimum=0, maximum=MAX_HORIZON)
                         if "av_max_relaxed" in t else None),
         terminal_set=_boolean("controller.terminal_set", t.get("terminal_set", True)),
@@ -427,6 +431,14 @@ def _parse_overrides(t: dict, system: LinearSystem) -> dict:
             key = err.where.split(".", 1)[-1]
             raise InputError(f"{where}.{key}" if key in changes else err.where, err.what) from None
     return out
+
+
+def _open_unit(where: str, value, closed_above: bool = False) -> float:
+    """A number in (0, 1) (``closed_above``: (0, 1]), checked with the case whatever method runs."""
+    x = as_scalar(where, value)
+    if not (0 < x < 1 or (closed_above and x == 1)):
+        raise InputError(where, f"must lie in (0, {'1]' if closed_above else '1)'}, got {x:g}")
+    return x
 
 
 def _boolean(where: str, value) -> bool:

@@ -361,7 +361,11 @@ def _parse_robots(r) -> TrackingSpec:
         raise
     names = [a.name for a in agents]
     pairs = tuple(CollisionPair(a, b) for i, a in enumerate(names) for b in names[i + 1:])
-    net = _prefixed("robots", lambda: InteractionNetwork(tuple(agents), pairs=pairs, radii=radii))
+    try:
+        net = InteractionNetwork(tuple(agents), pairs=pairs, radii=radii)
+    except InputError as err:       # the network's agents are the case's robots.fleet entries, in order
+        field = err.where.replace("agents[", "fleet[", 1) if err.where.startswith("agents[") else err.where
+        raise InputError(f"robots.{field}", err.what) from None
     share = as_scalar("robots.pair_rotation", r.get("pair_rotation", 1.0), positive=True)
     plant = r.get("plant", "unicycle")
     if plant not in ("unicycle", "linear"):
