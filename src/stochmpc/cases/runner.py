@@ -484,7 +484,8 @@ def network_fields(case: Case, result: MonteCarloResult, design, family: str, de
            "design_time_s": design_s,
            "theorem3": ({"trace_Xss": design.trace_Xss, "gain": design.gain, "variance_weights": design.variance_weights,
                          "nominal_set_scale": design.nominal_set_scale} if distributed else None)}
-    return out, [net.names[i] for i in owner]
+    names = net.names              # a list built per call: once, not once per row
+    return out, [names[i] for i in owner]
 
 
 def tracking_fields(case: Case, result: MonteCarloResult, design, design_s: float) -> dict:
