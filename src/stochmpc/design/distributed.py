@@ -442,10 +442,10 @@ def _positive_map_operator(network: Network, F_blocks, weights) -> sp.csr_matrix
     rows, cols, vals = [], [], []
 
     def put(i, j, M):
-        blk = sp.coo_matrix(M)
-        rows.append(blk.row + off[i])
-        cols.append(blk.col + off[j])
-        vals.append(blk.data)
+        r, c = np.nonzero(M)        # the triplets coo_matrix(M) takes (same order), without its 100 us of checks
+        rows.append(r + off[i])
+        cols.append(c + off[j])
+        vals.append(M[r, c])
 
     for i in range(network.M):
         Fi = F_blocks[i]
