@@ -6,6 +6,7 @@ case-file layer and the CLI can forward them as ``error: <where>: <what>``.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -43,7 +44,10 @@ def _describe(value: Any) -> str:
         return "nothing"
     if isinstance(value, (list, tuple)):
         return "a list"
-    return f"a {type(value).__name__}"
+    if isinstance(value, (int, float, np.number)):
+        return f"the number {value!r}"
+    kind = type(value).__name__
+    return f"{'an' if kind[:1].lower() in 'aeiou' else 'a'} {kind}"
 
 
 def strict_numbers(name: str, value: Any, what: str) -> None:
@@ -227,6 +231,59 @@ def check_noise_scale(name: str, value: Any) -> float:
     return x
 
 
+def as_gain(name: str, value: Any, m: int, n: int) -> np.ndarray:
+    """A feedback gain u = K x of shape (m, n), finite; a flat row of n numbers is taken for one input (m = 1)."""
+    if m == 1 and isinstance(value, (list, tuple, np.ndarray)):
+        try:
+            if np.ndim(value) == 1:
+                value = [list(value)]
+        except ValueError:          # ragged: as_matrix names it
+            pass
+    return as_matrix(name, value, m, n)
+
+
+def as_flag(name: str, value: Any) -> bool:
+    """A yes/no argument: ``True`` or ``False`` only (a string such as ``"no"`` is truthy in Python, so it is
+    refused rather than read as yes).
+
+    Examples
+    --------
+    >>> as_flag("terminal", np.True_)
+    True
+    >>> try:
+    ...     as_flag("terminal", "no")
+    ... except ValueError as err:
+    ...     print(err)
+    terminal: must be True or False; got a string ('no')
+    """
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    raise InputError(name, f"must be True or False; got {_describe(value)}")
+
+
+def measured_state(name: str, value: Any, size: int) -> np.ndarray:
+    """:func:`as_state` with a fast path for what a closed loop passes: a float array of shape ``(size,)``, taken
+    as it is once it is finite (one dot product, about 0.3 us; NaN or inf would otherwise come back as an input of
+    NaN or, through a solver, a finite input that answers nothing). Anything else goes through :func:`as_state`:
+    strings, booleans, columns, lists.
+
+    Examples
+    --------
+    >>> measured_state("x", np.array([0.3, -0.2]), 2)
+    array([ 0.3, -0.2])
+    >>> try:
+    ...     measured_state("x", np.array([0.3, np.nan]), 2)
+    ... except ValueError as err:
+    ...     print(err)
+    x: must contain only finite numbers
+    """
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (size,):
+        if math.isfinite(value @ value) or np.isfinite(value).all():      # x'x overflows only beyond 1e154
+            return value
+        raise InputError(name, "must contain only finite numbers")
+    return as_state(name, value, size)
+
+
 def as_state(name: str, value: Any, size: int) -> np.ndarray:
     """Return a state (or measurement) vector of ``size`` entries as a 1-D float array.
 
@@ -244,6 +301,8 @@ def as_state(name: str, value: Any, size: int) -> np.ndarray:
     ...     print(err)
     x: must have shape (2,) or (2, 1), got shape (1, 2)
     """
+    if isinstance(value, (str, bytes, dict)) or value is None:
+        raise InputError(name, f"must be a list of numbers; got {_describe(value)}")
     try:
         shape = np.shape(value)
     except ValueError:          # ragged nested lists

@@ -166,8 +166,26 @@ def _bound_vector(name: str, value, size: int, default: float) -> np.ndarray:
     return as_vector(name, value, size, finite=False)      # +-inf: no bound on that side
 
 
-def check_dimensions(constraints: list[ChanceConstraint], system: LinearSystem) -> None:
-    """Each constraint's a must match its variable's dimension."""
+_UNCHECKED = object()
+
+
+def check_dimensions(constraints: list[ChanceConstraint], system: LinearSystem, noise=_UNCHECKED,
+                     noise_name: str = "noise") -> None:
+    """The problem's objects are of their kinds, each constraint's a matches its variable's dimension and, when
+    ``noise`` is given, its dimension is the system's n_w (the columns of Bw)."""
+    from .noise import NoiseModel
+
+    if not isinstance(system, LinearSystem):
+        raise InputError("system", "must be a LinearSystem (stochmpc.LinearSystem)")
+    if noise is not _UNCHECKED:
+        if not isinstance(noise, NoiseModel):
+            raise InputError(noise_name, "must be a noise model (stochmpc.make_noise)")
+        if noise.dim != system.nw:
+            raise InputError(f"{noise_name}.cov", f"must be {system.nw}x{system.nw} to match Bw, is "
+                             f"{noise.dim}x{noise.dim}")
+    if not isinstance(constraints, (list, tuple)) or not all(isinstance(c, ChanceConstraint) for c in constraints):
+        raise InputError("constraints", "must be a list of ChanceConstraint (stochmpc.ChanceConstraint, "
+                         "stochmpc.box_constraints)")
     for i, c in enumerate(constraints):
         size = {"state": system.n, "input": system.m,
                 "output": None if system.C is None else system.C.shape[0]}[c.kind]

@@ -175,12 +175,10 @@ class LinearSystem(Dimensions):
         >>> plant.step([[1.0], [0.0]], [[2.0]], [[0.0], [0.0]])     # columns mean the same
         array([2., 2.])
         """
-        x, u, w = np.asarray(x, dtype=float), np.asarray(u, dtype=float), np.asarray(w, dtype=float)
-        if x.shape != (self.n,) or u.shape != (self.m,) or w.shape != (self.nw,):
-            # the slow path only for other shapes: a (n, 1) column would otherwise broadcast to (n, n)
-            from ._checks import as_state
+        from ._checks import measured_state
 
-            x, u, w = as_state("x", x, self.n), as_state("u", u, self.m), as_state("w", w, self.nw)
+        # a (n, 1) column would otherwise broadcast to (n, n); NaN would come back as a NaN state
+        x, u, w = measured_state("x", x, self.n), measured_state("u", u, self.m), measured_state("w", w, self.nw)
         return self.A @ x + self.B @ u + self.Bw @ w
 
     def is_stabilisable(self, tol: float = 1e-9) -> bool:

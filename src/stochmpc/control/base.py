@@ -136,11 +136,12 @@ def agent_state(x, n: int, who: str) -> np.ndarray:
     A column ``(n, 1)`` means the same as ``(n,)``; any other shape is refused naming ``x`` and the agent
     (``who``, e.g. ``"robot 'r1'"``), so a user of a network or fleet learns which agent was fed what.
     """
-    from .._checks import InputError
+    from .._checks import InputError, measured_state
 
-    x = np.asarray(x, dtype=float)
-    if x.shape == (n, 1):
-        x = x[:, 0]
-    if x.shape != (n,):
-        raise InputError("x", f"{who} measures {n} states, got shape {x.shape}")
-    return x
+    try:
+        shape = np.shape(x)
+    except ValueError:              # ragged nested lists
+        raise InputError("x", f"{who} measures {n} states, got a ragged list") from None
+    if shape not in ((n,), (n, 1)):
+        raise InputError("x", f"{who} measures {n} states, got shape {shape}")
+    return measured_state("x", x, n)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import as_int, as_state
+from .._checks import as_int, measured_state
 from ..design.nominal import NominalDesign
 from ..model import Preview
 from .base import InfeasibleStart, StepInfo, accept_design
@@ -114,9 +114,7 @@ class NominalMPC:
         ((1,), True)
         """
         d = self.design
-        x = np.asarray(x, dtype=float)
-        if x.shape != (d.n,):
-            x = as_state("x", x, d.n)
+        x = measured_state("x", x, d.n)
         b = self._b0 - self._E @ x
         if self.t < self.constraints_from:
             b = b.copy()

@@ -34,10 +34,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import InputError, as_int, as_state
+from .._checks import InputError, as_int, measured_state
 from ..design.psmpc import PSMPCDesign
 from ..model import Preview
-from .base import InfeasibleStart, StepInfo, adopt_offline
+from .base import InfeasibleStart, StepInfo, accept_design, adopt_offline
 from .qp import (
     INF,
     CriticalRegions,
@@ -96,6 +96,14 @@ class _PSMPCBase:
         self.constraints_from = as_int("constraints_from", constraints_from, minimum=0)
         d = design
         adopt_offline(self, "condensed", self._build_condensed)
+        if preview is not None:
+            if not isinstance(preview, Preview):
+                raise InputError("preview", "must be a stochmpc.Preview (known offsets and bound changes)")
+            rows = 1 + max([int(i) for i in d.state_source] + [int(i) for i in d.input_source] + [-1])
+            if preview.offset.shape[1] != d.n or preview.bound_delta.shape[1] < rows:
+                raise InputError("preview", f"must hold {d.n} offsets and {rows} bound changes a step (the design's "
+                                 f"states and scalar constraints), holds {preview.offset.shape[1]} and "
+                                 f"{preview.bound_delta.shape[1]}")
         self.preview = preview
         self._preview = self._preview_terms(preview) if preview is not None else None
         self._pv_df = np.zeros(self._H.shape[0])
@@ -207,9 +215,7 @@ class _PSMPCBase:
         InfeasibleStart
             At time 0, when the method's problem has no solution at ``x``.
         """
-        x = np.asarray(x, dtype=float)
-        if x.shape != (self.design.n,):
-            x = as_state("x", x, self.design.n)
+        x = measured_state("x", x, self.design.n)
         t = self.t
         if self._preview is not None:
             self._pv_df, self._pv_db, self._pv_cross = self._preview.terms(t)
@@ -336,7 +342,7 @@ class FixedGainPSMPC(_PSMPCBase):
 
     def __init__(self, design: PSMPCDesign, constraints_from: int = 0, preview: Preview | None = None,
                  reset_policy: str = "cost", explicit_regions: bool = True) -> None:
-        if design.variant not in ("fixed", "of-fixed"):
+        if getattr(design, "variant", None) not in ("fixed", "of-fixed"):
             raise InputError("design", "psmpc-fixed needs a design with variant='fixed'")
         self.explicit_regions = bool(explicit_regions)
         super().__init__(design, constraints_from, preview, reset_policy)
@@ -461,9 +467,7 @@ class FixedGainPSMPC(_PSMPCBase):
         """
         if not self._lean or self.t < self.constraints_from:
             return super().step(x)
-        x = np.asarray(x, dtype=float)
-        if x.shape != self._x_shape:
-            x = as_state("x", x, self.design.n)
+        x = measured_state("x", x, self.design.n)
         t = self.t
         cost1, Kx, w1, q1 = self._solve_reset_lean(x)
         w = self._w
@@ -745,7 +749,7 @@ class OptimisedGainPSMPC(_PSMPCBase):
 
     def __init__(self, design: PSMPCDesign, constraints_from: int = 0, preview: Preview | None = None,
                  reset_policy: str = "cost") -> None:
-        if design.variant != "optimised":
+        if getattr(design, "variant", None) != "optimised":
             raise InputError("design", "psmpc needs a design with variant='optimised'")
         if preview is not None:
             raise InputError("preview", "psmpc (optimised gains) does not take a preview; use psmpc-fixed")
@@ -928,6 +932,7 @@ def solve_compiled(problem, options: dict, accept_inaccurate: bool = False) -> b
 
 def make_psmpc_controller(design: PSMPCDesign, constraints_from: int = 0) -> FixedGainPSMPC | OptimisedGainPSMPC:
     """The controller for a design: fixed gains -> ``psmpc-fixed``, optimised -> ``psmpc``."""
+    accept_design(design, PSMPCDesign, "design_psmpc")
     if design.variant == "fixed":
         return FixedGainPSMPC(design, constraints_from)
     return OptimisedGainPSMPC(design, constraints_from)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import as_int, as_state
+from .._checks import as_int, measured_state
 from ..design.robust import RobustDesign
 from .base import InfeasibleStart, StepInfo, accept_design
 from .qp import INF, ParametricQP, condensed_cost, prediction_matrices
@@ -148,9 +148,7 @@ class RobustMPC:
         ((1,), False)
         """
         d = self.design
-        x = np.asarray(x, dtype=float)
-        if x.shape != (d.n,):
-            x = as_state("x", x, d.n)
+        x = measured_state("x", x, d.n)
         if self._last is not None and self._plan is not None:
             xp, up = self._last
             w = np.linalg.lstsq(d.Bw, x - d.A @ xp - d.B @ up, rcond=None)[0]

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import as_int, as_state
+from .._checks import as_int, measured_state
 from ..design.scenario import ScenarioDesign
 from ..noise import make_noise
 from .base import InfeasibleStart, StepInfo, accept_design
@@ -111,9 +111,7 @@ class ScenarioMPC:
             At time 0, when the method's problem has no solution at ``x``.
         """
         d = self.design
-        x = np.asarray(x, dtype=float)
-        if x.shape != (d.n,):
-            x = as_state("x", x, d.n)
+        x = measured_state("x", x, d.n)
         Ns, N, m, nw = d.n_samples, d.N, d.m, d.nw
         w = self._noise.sample(self._rng, Ns * N).reshape(Ns, N * nw)                   # scenarios w^[k]
         D = np.einsum("pab,kb->kap", self._Etheta, w)                                   # (Ns, Nm, ntheta)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import as_int, as_state
+from .._checks import as_int, measured_state
 from ..design.tube import AverageViolationDesign, TubeDesign
 from ..model import Preview
 from .base import InfeasibleStart, StepInfo, accept_design, adopt_offline
@@ -187,9 +187,7 @@ class TubeMPC:
         (1,)
         """
         d = self.design
-        x = np.asarray(x, dtype=float)
-        if x.shape != (d.n,):
-            x = as_state("x", x, d.n)
+        x = measured_state("x", x, d.n)
         self._observe(x)
         regions = self._use_regions and self.t >= self.constraints_from
         if regions and self._region is not None:

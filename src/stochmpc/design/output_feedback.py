@@ -147,12 +147,15 @@ def design_psmpc_of(system: LinearSystem, noise: NoiseModel, measurement_noise: 
           null(H)) that stabilises sqrt(2)(A + B K) (Assumption 1);
         - ``open-loop``: u_t = u_bar_t (no feedback on the plant input), H u_bar_t <= b; needs A stable.
     """
+    check_dimensions(constraints, system, noise)
     if system.C is None:
         raise InputError("system.C", "output feedback needs the output matrix C")
     N = as_int("N", N, minimum=1)
     n, m, p_out = system.n, system.m, system.C.shape[0]
-    if noise.dim != system.nw:
-        raise InputError("noise.cov", f"must be {system.nw}x{system.nw} to match Bw")
+    from ..noise import NoiseModel
+
+    if not isinstance(measurement_noise, NoiseModel):
+        raise InputError("measurement_noise", "must be a noise model (stochmpc.make_noise)")
     if measurement_noise.dim != p_out:
         raise InputError("measurement_noise.cov", f"must be {p_out}x{p_out} to match C")
     V = measurement_noise.cov

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import InputError, as_int, as_scalar, horizon_alias, weight_matrix
+from .._checks import InputError, as_flag, as_gain, as_int, as_scalar, horizon_alias, weight_matrix
 from ..chance.errormaps import accumulated_error_rows
 from ..chance.ffunc import f_factor
 from ..chance.quantile import cumulative_quantiles
@@ -354,10 +354,9 @@ def design_psmpc(system: LinearSystem, noise: NoiseModel, constraints: list[Chan
     if variant not in VARIANTS:
         raise InputError("variant", f"unknown variant {variant!r}; one of {', '.join(VARIANTS)}")
     N = as_int("N", N, minimum=1)
+    check_dimensions(constraints, system, noise)
     n, m = system.n, system.m
-    if noise.dim != system.nw:
-        raise InputError("noise.cov", f"must be {system.nw}x{system.nw} to match Bw, is {noise.dim}x{noise.dim}")
-    check_dimensions(constraints, system)
+    terminal_inputs, terminal_set = as_flag("terminal_inputs", terminal_inputs), as_flag("terminal_set", terminal_set)
     Q = weight_matrix("Q", Q, n, definite=False)
     R = weight_matrix("R", R, m, definite=True)
     scale = as_scalar("terminal_noise_scale", terminal_noise_scale)
@@ -378,7 +377,7 @@ def design_psmpc(system: LinearSystem, noise: NoiseModel, constraints: list[Chan
             K, _ = lqr_gain(system.A, system.B, Q, R)
         except (np.linalg.LinAlgError, ValueError):
             raise InputError("Q", "the LQ problem has no stabilising solution ((Q, A) not detectable?)") from None
-    K = np.asarray(K, dtype=float).reshape(m, n)
+    K = as_gain("K", K, m, n)
     Phi = system.A + system.B @ K
     if spectral_radius(Phi) >= 1:
         raise InputError("K", f"A + B K is not stable (spectral radius {spectral_radius(Phi):.4g})")

@@ -109,7 +109,7 @@ def design_robust(system: LinearSystem, noise: NoiseModel, constraints: list[Cha
     [0.1443, 0.1443]
     """
     N = as_int("N", N, minimum=1)
-    check_dimensions(constraints, system)
+    check_dimensions(constraints, system, noise)
     Q = weight_matrix("Q", Q, system.n, definite=False)
     R = weight_matrix("R", R, system.m, definite=True)
     system.require_stabilisable()

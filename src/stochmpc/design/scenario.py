@@ -96,7 +96,7 @@ def design_scenario(system: LinearSystem, noise: NoiseModel, constraints: list[C
     (498, 59)
     """
     N = as_int("N", N, minimum=1)
-    check_dimensions(constraints, system)
+    check_dimensions(constraints, system, noise)
     Q = weight_matrix("Q", Q, system.n, definite=False)
     R = weight_matrix("R", R, system.m, definite=True)
     confidence = as_scalar("scenario_confidence", confidence)

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import InputError, as_int, as_scalar, horizon_alias, weight_matrix
+from .._checks import InputError, as_flag, as_gain, as_int, as_scalar, horizon_alias, weight_matrix
 from ..chance.quantile import LatticeSum
 from ..chance.tightening import quantile_terms, tightening
 from ..constraints import ChanceConstraint, check_dimensions
@@ -274,9 +274,7 @@ def _terminal_set(Phi, Bw, wb, N, L, rows, rhs_bounds, tau, margin_of):
 def _validate_common(system, noise, constraints, Q, R, N, rule, inputs, terminal_horizon):
     N = as_int("N", N, minimum=1)
     L = as_int("terminal_horizon", terminal_horizon, minimum=0)
-    if noise.dim != system.nw:
-        raise InputError("noise.cov", f"must be {system.nw}x{system.nw} to match Bw, is {noise.dim}x{noise.dim}")
-    check_dimensions(constraints, system)
+    check_dimensions(constraints, system, noise)
     Q = weight_matrix("Q", Q, system.n, definite=False)
     R = weight_matrix("R", R, system.m, definite=True)
     if rule not in RULES:
@@ -290,13 +288,14 @@ def _validate_common(system, noise, constraints, Q, R, N, rule, inputs, terminal
 def _tube_core(system, noise, constraints, Q, R, N, rule, inputs, L, bound, tau_of, terminal=True, gain_R=None,
                K=None):
     """Everything t-SMPC and av-SMPC share; ``tau_of(i, g, p)`` is the one-step tightening of state row i."""
+    terminal = as_flag("terminal", terminal)
     if K is None:
         R_K = R if gain_R is None else weight_matrix("gain_R", gain_R, system.m, definite=True)
         try:
             K, _ = lqr_gain(system.A, system.B, Q, R_K)
         except (np.linalg.LinAlgError, ValueError):
             raise InputError("Q", "the LQ problem has no stabilising solution ((Q, A) not detectable?)") from None
-    K = np.asarray(K, dtype=float).reshape(system.m, system.n)
+    K = as_gain("K", K, system.m, system.n)
     Phi = system.A + system.B @ K
     if spectral_radius(Phi) >= 1:
         raise InputError("K", f"A + B K is not stable (spectral radius {spectral_radius(Phi):.4g})")

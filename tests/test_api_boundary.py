@@ -1,0 +1,92 @@
+"""The Python boundary: a caller's mistake is a ValueError naming the argument, never another exception or a
+silent answer (found by fuzzing the public API: NaN states stepped into NaN or finite inputs, truthy strings read
+as yes, objects of the wrong kind failing deep inside)."""
+
+import numpy as np
+import pytest
+
+import stochmpc as sm
+from stochmpc.cases.runner import scenario_for
+
+
+def _refused(call, where: str) -> str:
+    with pytest.raises(ValueError) as err:
+        call()
+    assert type(err.value).__name__ == "InputError", repr(err.value)
+    assert str(err.value).startswith(f"{where}: "), str(err.value)
+    return str(err.value)
+
+
+@pytest.fixture(scope="module")
+def academic():
+    system = sm.LinearSystem(A=[[1.6, 1.1], [-0.7, 1.2]], B=[[1.0], [1.0]])
+    noise = sm.make_noise("gaussian", cov=np.eye(2) / 144)
+    cons = [sm.ChanceConstraint("state", a=[1.0, 0.1364], b=0.5, p=0.2)]
+    cons += sm.box_constraints("input", lower=[-2.0], upper=[2.0], p=0.1)
+    return system, noise, cons
+
+
+@pytest.mark.parametrize("method", ["psmpc-fixed", "tsmpc", "ssmpc", "robust", "nominal", "ifsmpc", "rismpc"])
+@pytest.mark.parametrize("bad, says", [([np.nan, 0.0], "must contain only finite numbers"),
+                                       (np.array([0.0, np.inf]), "must contain only finite numbers"),
+                                       ([True, False], "must be a list of numbers; got a boolean"),
+                                       ("ab", "must be a list of numbers; got a string")])
+def test_every_controller_refuses_a_measurement_that_is_no_state(method, bad, says):
+    _, scenario = scenario_for(sm.builtin_case("academic"), method)
+    ctrl = scenario.controller_factory()
+    assert _refused(lambda: ctrl.step(bad), "x").startswith(f"x: {says}")
+    assert ctrl.t == 0                                        # nothing was stepped
+
+
+def test_the_plant_step_refuses_nan_and_keeps_its_fast_path_exact(academic):
+    system, _, _ = academic
+    _refused(lambda: system.step([np.nan, 2.0], [0.5], [0.0, 0.0]), "x")
+    _refused(lambda: system.step(np.zeros(2), np.array([np.inf]), np.zeros(2)), "u")
+    x, u, w = np.array([0.3, -0.2]), np.array([0.5]), np.array([0.01, 0.02])
+    np.testing.assert_array_equal(system.step(x, u, w), system.A @ x + system.B @ u + w)
+
+
+@pytest.mark.parametrize("change, where", [
+    ({"noise": None}, "noise"),
+    ({"noise": {"cov": 1.0}}, "noise"),
+    ({"constraints": None}, "constraints"),
+    ({"constraints": [{}]}, "constraints"),
+    ({"system": "plant"}, "system"),
+    ({"K": [[1.0, 1.0, 1.0]]}, "K"),
+    ({"K": "lqr"}, "K"),
+    ({"K": [[np.nan, 1.0]]}, "K"),
+    ({"terminal_set": "no"}, "terminal_set"),
+    ({"terminal_inputs": 2}, "terminal_inputs"),
+])
+def test_design_psmpc_names_the_argument_of_the_wrong_kind(academic, change, where):
+    system, noise, cons = academic
+    args = {"system": system, "noise": noise, "constraints": cons, "Q": 1.0, "R": 1.0, "N": 5, **change}
+    _refused(lambda: sm.design_psmpc(**args), where)
+
+
+def test_a_one_input_gain_may_be_a_flat_row(academic):
+    system, noise, cons = academic
+    K = sm.design_psmpc(system, noise, cons, 1.0, 1.0, 5).K
+    flat = sm.design_psmpc(system, noise, cons, 1.0, 1.0, 5, K=K[0].tolist())
+    np.testing.assert_array_equal(flat.K, K)
+
+
+def test_tube_flags_and_noise_dimension(academic):
+    system, noise, cons = academic
+    _refused(lambda: sm.design_tsmpc(system, noise, cons, 1.0, 1.0, 5, bound=0.3, terminal="no"), "terminal")
+    three = sm.make_noise("gaussian", cov=0.01 * np.eye(3))
+    assert _refused(lambda: sm.design_scenario(system, three, cons, 1.0, 1.0, 5), "noise.cov").endswith(
+        "must be 2x2 to match Bw, is 3x3")
+
+
+def test_controllers_refuse_a_design_or_preview_of_the_wrong_kind(academic):
+    system, noise, cons = academic
+    tube = sm.design_tsmpc(system, noise, cons, 1.0, 1.0, 5, bound=0.3)
+    fixed = sm.design_psmpc(system, noise, cons, 1.0, 1.0, 5)
+    _refused(lambda: sm.FixedGainPSMPC(None), "design")
+    _refused(lambda: sm.OptimisedGainPSMPC(fixed), "design")
+    _refused(lambda: sm.make_psmpc_controller(tube), "design")
+    _refused(lambda: sm.FixedGainPSMPC(fixed, preview="x"), "preview")
+    wrong = sm.Preview(offset=np.zeros((20, 3)), bound_delta=np.zeros((20, 3)))
+    assert "must hold 2 offsets and 3 bound changes a step" in _refused(
+        lambda: sm.FixedGainPSMPC(fixed, preview=wrong), "preview")
