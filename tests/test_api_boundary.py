@@ -90,3 +90,45 @@ def test_controllers_refuse_a_design_or_preview_of_the_wrong_kind(academic):
     wrong = sm.Preview(offset=np.zeros((20, 3)), bound_delta=np.zeros((20, 3)))
     assert "must hold 2 offsets and 3 bound changes a step" in _refused(
         lambda: sm.FixedGainPSMPC(fixed, preview=wrong), "preview")
+
+
+@pytest.fixture(scope="module")
+def saved(academic, tmp_path_factory):
+    system, noise, cons = academic
+    design = sm.design_psmpc(system, noise, cons, 1.0, 1.0, 5)
+    folder = tmp_path_factory.mktemp("designs")
+    design.save(folder / "d.json")
+    design.save(folder / "d.npz")
+    return design, folder
+
+
+@pytest.mark.parametrize("edit, where, says", [
+    (lambda d: d.update(A=[[float("nan"), 0.0], [0.0, 1.0]]), "design.A", "must not contain NaN"),
+    (lambda d: d.update(K=[[1.0, 2.0, 3.0]]), "design.K", "must be 1x2 (inputs x states), has shape (1, 3)"),
+    (lambda d: d.pop("K"), "design.K", "is missing"),
+    (lambda d: d.update(N="five"), "design.N", "must be a whole number"),
+    (lambda d: d.update(A="ab"), "design.A", "must be an array of numbers"),
+])
+def test_a_design_document_edited_wrong_is_refused_naming_its_field(saved, edit, where, says):
+    design, _ = saved
+    data = design.to_dict()
+    edit(data)
+    assert _refused(lambda: sm.PSMPCDesign.from_dict(data), where) == f"{where}: {says}"
+
+
+def test_a_design_file_missing_cut_short_or_of_another_kind_is_refused_naming_the_path(saved, tmp_path):
+    design, folder = saved
+    for suffix in (".json", ".npz"):
+        again = sm.PSMPCDesign.load(folder / f"d{suffix}")
+        assert again.to_dict() == design.to_dict()                  # the checks refuse nothing that was saved
+        cut = tmp_path / f"cut{suffix}"
+        cut.write_bytes((folder / f"d{suffix}").read_bytes()[:200])
+        assert "cannot read a" in _refused(lambda c=cut: sm.PSMPCDesign.load(c), "path")
+    _refused(lambda: sm.PSMPCDesign.load(tmp_path / "nowhere.json"), "path")
+    _refused(lambda: sm.PSMPCDesign.load(tmp_path), "path")
+    (tmp_path / "list.json").write_text("[1, 2]")
+    _refused(lambda: sm.PSMPCDesign.load(tmp_path / "list.json"), "design")
+    (tmp_path / "file").write_text("not a directory")
+    _refused(lambda: design.save(tmp_path / "file" / "d.json"), "path")
+    design.save(tmp_path / "new" / "folder" / "d.json")            # a missing directory is made
+    assert sm.PSMPCDesign.load(tmp_path / "new" / "folder" / "d.json").to_dict() == design.to_dict()

@@ -47,11 +47,9 @@ Departures and choices, each stated in the report's notes:
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
-from pathlib import Path
 
 import numpy as np
 import scipy.linalg as sla
@@ -65,7 +63,7 @@ from ..chance.ffunc import f_factor
 from ..model import lqr_gain, spectral_radius
 from ..network import Network
 from ..sets import EmptyTerminalSet, Polytope, maximal_positive_invariant
-from .io import PersistentDesign
+from .io import PersistentDesign, checked_build, read_json_document, write_json_document
 
 GAINS = ("auto", "lmi", "lq")
 WEIGHTS = ("auto", "uniform", "proportional")
@@ -288,21 +286,24 @@ class DPSMPCDesign:
 
     @classmethod
     def from_dict(cls, data: dict) -> DPSMPCDesign:
-        if data.get("format") != cls.FORMAT:
+        if not isinstance(data, dict) or data.get("format") != cls.FORMAT:
             raise InputError("design", f"not a {cls.FORMAT} document")
-        kwargs = {f.name: data.get(f.name) for f in fields(cls)}
-        kwargs["agents"] = tuple(AgentDesign.from_dict(a) for a in data["agents"])
-        kwargs["names"] = tuple(data["names"])
-        kwargs["timings"] = dict(data.get("timings") or {})
-        return cls(**kwargs)
+
+        def build():
+            kwargs = {f.name: data.get(f.name) for f in fields(cls)}
+            kwargs["agents"] = tuple(AgentDesign.from_dict(a) for a in data["agents"])
+            kwargs["names"] = tuple(data["names"])
+            kwargs["timings"] = dict(data.get("timings") or {})
+            return cls(**kwargs)
+        return checked_build(cls.FORMAT, build)
 
     def save(self, path) -> None:
         """Write JSON (no pickle)."""
-        Path(path).write_text(json.dumps(self.to_dict()))
+        write_json_document(path, self.to_dict())
 
     @classmethod
     def load(cls, path) -> DPSMPCDesign:
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        return cls.from_dict(read_json_document(path, cls.FORMAT))
 
 
 # ============================================================================ step 1: the decentralised gain

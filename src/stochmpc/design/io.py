@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import json
-from dataclasses import fields
+import zipfile
+from dataclasses import MISSING, fields
 from pathlib import Path
 
 import numpy as np
 
-from .._checks import InputError
+from .._checks import InputError, as_int
 from ..model import Dimensions
 
 
@@ -65,38 +66,130 @@ class PersistentDesign(Dimensions):
 
     @classmethod
     def from_dict(cls, data: dict):
+        """The design a :meth:`to_dict` document describes, checked: every field present, arrays of numbers without
+        NaN, the plant's and the gain's shapes consistent, N a positive whole number (a document edited by hand or
+        cut short is refused naming its field, not stepped into a wrong answer)."""
+        if not isinstance(data, dict):
+            raise InputError("design", f"must be a table (a {cls.FORMAT} document), got {type(data).__name__}")
         if data.get("format") != cls.FORMAT:
             raise InputError("design", f"not a {cls.FORMAT} document")
         kwargs = {}
         for f in fields(cls):
+            if f.name not in data and f.default is MISSING and f.default_factory is MISSING:
+                raise InputError(f"design.{f.name}", "is missing")
             v = data.get(f.name)
-            kwargs[f.name] = v if (v is None or f.name in cls.SCALAR_FIELDS) else np.array(v, dtype=float)
-        cls._fix_shapes(kwargs)
+            if v is None or f.name in cls.SCALAR_FIELDS:
+                kwargs[f.name] = v
+                continue
+            try:
+                arr = np.array(v, dtype=float)
+            except (TypeError, ValueError):
+                raise InputError(f"design.{f.name}", "must be an array of numbers") from None
+            if np.isnan(arr).any():
+                raise InputError(f"design.{f.name}", "must not contain NaN")
+            kwargs[f.name] = arr
+        if "N" in kwargs:
+            kwargs["N"] = as_int("design.N", kwargs["N"], minimum=1)
+        try:
+            cls._fix_shapes(kwargs)
+        except (ValueError, TypeError, IndexError, KeyError):
+            raise InputError("design", "its arrays do not have the shapes of one design (A, B and the row tables)") \
+                from None
+        _check_plant_shapes(kwargs)
         signals = data.get("signals")
         if signals is not None and not isinstance(signals, dict):
             raise InputError("design.signals", "must be a table of dt and signal names")
-        return cls(**kwargs).with_signals(signals or {})
+        try:
+            design = cls(**kwargs)
+        except (TypeError, ValueError, AttributeError) as err:
+            if isinstance(err, InputError):
+                raise
+            raise InputError("design", f"not a consistent {cls.FORMAT} document ({err})") from None
+        return design.with_signals(signals or {})
 
     def save(self, path) -> None:
-        """Write JSON (``.json``) or a NumPy archive (``.npz``, no pickled objects)."""
+        """Write JSON (``.json``) or a NumPy archive (``.npz``, no pickled objects); the directory is made."""
         path = Path(path)
         data = self.to_dict()
-        if path.suffix == ".npz":
-            text = self.JSON_FIELDS + (("signals",) if "signals" in data else ())
-            arrays = {k: np.asarray(v) for k, v in data.items() if k not in text and v is not None}
-            for k in text:
-                arrays[k] = np.asarray(json.dumps(data.get(k)))
-            np.savez_compressed(path, **arrays)
-        else:
-            path.write_text(json.dumps(data))
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            if path.suffix == ".npz":
+                text = self.JSON_FIELDS + (("signals",) if "signals" in data else ())
+                arrays = {k: np.asarray(v) for k, v in data.items() if k not in text and v is not None}
+                for k in text:
+                    arrays[k] = np.asarray(json.dumps(data.get(k)))
+                np.savez_compressed(path, **arrays)
+            else:
+                path.write_text(json.dumps(data))
+        except OSError as err:
+            raise InputError("path", f"cannot write {path} ({err.strerror or err})") from None
 
     @classmethod
     def load(cls, path):
+        """The design saved at ``path`` (``.npz`` or JSON); a file that is missing, cut short or not a design of this
+        kind is refused naming ``path`` (or the field at fault)."""
         path = Path(path)
-        if path.suffix == ".npz":
-            with np.load(path, allow_pickle=False) as z:
-                data = {k: z[k].tolist() for k in z.files}
-            for k in cls.JSON_FIELDS + ("signals",):
-                data[k] = json.loads(data[k]) if k in data else None
-            return cls.from_dict(data)
-        return cls.from_dict(json.loads(path.read_text()))
+        try:
+            if path.suffix == ".npz":
+                with np.load(path, allow_pickle=False) as z:
+                    data = {k: z[k].tolist() for k in z.files}
+                for k in cls.JSON_FIELDS + ("signals",):
+                    data[k] = json.loads(data[k]) if k in data else None
+            else:
+                data = json.loads(path.read_text())
+        except InputError:
+            raise
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as err:
+            reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err) or type(err).__name__
+            raise InputError("path", f"cannot read a {cls.FORMAT} design from {path} ({reason})") from None
+        return cls.from_dict(data)
+
+
+def _check_plant_shapes(kwargs: dict) -> None:
+    """A, B (and K where the design has one) of one plant: A n x n, B n x m, K m x n."""
+    A, B, K = kwargs.get("A"), kwargs.get("B"), kwargs.get("K")
+    if A is None or B is None:
+        return
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise InputError("design.A", f"must be square, has shape {A.shape}")
+    if B.ndim != 2 or B.shape[0] != A.shape[0]:
+        raise InputError("design.B", f"must have {A.shape[0]} rows like A, has shape {B.shape}")
+    if isinstance(K, np.ndarray) and K.shape != (B.shape[1], A.shape[0]):
+        raise InputError("design.K", f"must be {B.shape[1]}x{A.shape[0]} (inputs x states), has shape {K.shape}")
+
+
+
+def read_json_document(path, what: str) -> dict:
+    """The JSON document at ``path``; a missing, unreadable or cut-short file is refused naming ``path``."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
+        raise InputError("path", f"cannot read a {what} design from {path} ({reason})") from None
+    if not isinstance(data, dict):
+        raise InputError("design", f"must be a table (a {what} document), got {type(data).__name__}")
+    return data
+
+
+def write_json_document(path, data: dict) -> None:
+    """``data`` as JSON at ``path`` (its directory made); an unwritable path is refused naming ``path``."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(data))
+    except OSError as err:
+        raise InputError("path", f"cannot write {path} ({err.strerror or err})") from None
+
+
+def checked_build(what: str, build):
+    """``build()`` for a design read from a document: a missing key or a value of the wrong kind is refused as
+    an inconsistent document (the fields' own checks name themselves)."""
+    try:
+        return build()
+    except InputError:
+        raise
+    except KeyError as err:
+        raise InputError(f"design.{err.args[0]}", "is missing") from None
+    except (TypeError, ValueError, AttributeError, IndexError) as err:
+        raise InputError("design", f"not a consistent {what} document ({err})") from None

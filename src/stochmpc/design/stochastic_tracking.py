@@ -119,22 +119,23 @@ class SDPCDesign:
 
     @classmethod
     def from_dict(cls, d: dict) -> SDPCDesign:
-        if d.get("format") != "stochmpc.dpsmpc-tracking/1":
+        from .io import checked_build
+
+        if not isinstance(d, dict) or d.get("format") != "stochmpc.dpsmpc-tracking/1":
             raise InputError("design", "not a stochmpc.dpsmpc-tracking/1 document")
-        return cls(tuple(SDPCAgentDesign.from_dict(a) for a in d["agents"]), d["trace_Xbar"])
+        return checked_build("stochmpc.dpsmpc-tracking/1", lambda: cls(
+            tuple(SDPCAgentDesign.from_dict(a) for a in d["agents"]), d["trace_Xbar"]))
 
     def save(self, path) -> None:
-        import json
-        from pathlib import Path
+        from .io import write_json_document
 
-        Path(path).write_text(json.dumps(self.to_dict()))
+        write_json_document(path, self.to_dict())
 
     @classmethod
     def load(cls, path) -> SDPCDesign:
-        import json
-        from pathlib import Path
+        from .io import read_json_document
 
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        return cls.from_dict(read_json_document(path, "stochmpc.dpsmpc-tracking/1"))
 
 
 def tracking_matrix(A, B, C, where: str = "agents") -> tuple[np.ndarray, np.ndarray]:

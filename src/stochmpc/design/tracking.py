@@ -350,24 +350,25 @@ class DPCDesign:
 
     @classmethod
     def from_dict(cls, d: dict) -> DPCDesign:
-        if d.get("format") != "stochmpc.dpc/1":
+        from .io import checked_build
+
+        if not isinstance(d, dict) or d.get("format") != "stochmpc.dpc/1":
             raise InputError("design", "not a stochmpc.dpc/1 document")
-        return cls(tuple(DPCAgentDesign.from_dict(a) for a in d["agents"]), np.array(d["chi_F"]),
-                   np.array(d["chi_G"]).reshape(len(d["chi_F"]), -1), np.array(d["chi_offsets"], dtype=int),
-                   d["rho_F"], d["rho_F_local"], d["rho_chi"], d["small_gain"], d["gain"])
+        return checked_build("stochmpc.dpc/1", lambda: cls(
+            tuple(DPCAgentDesign.from_dict(a) for a in d["agents"]), np.array(d["chi_F"]),
+            np.array(d["chi_G"]).reshape(len(d["chi_F"]), -1), np.array(d["chi_offsets"], dtype=int),
+            d["rho_F"], d["rho_F_local"], d["rho_chi"], d["small_gain"], d["gain"]))
 
     def save(self, path) -> None:
-        import json
-        from pathlib import Path
+        from .io import write_json_document
 
-        Path(path).write_text(json.dumps(self.to_dict()))
+        write_json_document(path, self.to_dict())
 
     @classmethod
     def load(cls, path) -> DPCDesign:
-        import json
-        from pathlib import Path
+        from .io import read_json_document
 
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        return cls.from_dict(read_json_document(path, "stochmpc.dpc/1"))
 
 
 def _per_agent(name: str, value, net: InteractionNetwork, dim: str, definite: bool) -> list[np.ndarray]:
