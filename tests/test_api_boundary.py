@@ -132,3 +132,29 @@ def test_a_design_file_missing_cut_short_or_of_another_kind_is_refused_naming_th
     _refused(lambda: design.save(tmp_path / "file" / "d.json"), "path")
     design.save(tmp_path / "new" / "folder" / "d.json")            # a missing directory is made
     assert sm.PSMPCDesign.load(tmp_path / "new" / "folder" / "d.json").to_dict() == design.to_dict()
+
+
+def test_noise_draws_lqr_and_campaign_arguments_are_checked(academic):
+    system, noise, cons = academic
+    rng = np.random.default_rng(0)
+    _refused(lambda: noise.sample(None, 3), "rng")
+    _refused(lambda: noise.sample(rng, -1), "size")
+    _refused(lambda: noise.sample(rng, 1.5), "size")
+    assert noise.sample(np.random.default_rng(1), 4).shape == (4, 2)
+    assert _refused(lambda: sm.lqr_gain(np.diag([2.0, 1.0]), [[0.0], [1.0]], np.eye(2), 1.0), "Q").endswith(
+        "(A, B) not stabilisable or (Q, A) not detectable")
+    _refused(lambda: sm.lqr_gain(np.eye(2), [[1.0], [0.0]], np.eye(2), [[0.0]]), "R")
+    design = sm.design_psmpc(system, noise, cons, 1.0, 1.0, 5)
+    good = {"system": system, "noise": noise, "constraints": tuple(cons),
+            "controller_factory": lambda: sm.FixedGainPSMPC(design), "x0": [0.3, -0.2], "steps": 5,
+            "Q": np.eye(2), "R": np.eye(1)}
+    _refused(lambda: sm.Scenario(**{**good, "steps": 0}), "steps")
+    _refused(lambda: sm.Scenario(**{**good, "controller_factory": 5}), "controller_factory")
+    _refused(lambda: sm.Scenario(**{**good, "Q": np.eye(3)}), "Q")
+    scenario = sm.Scenario(**good)
+    _refused(lambda: sm.monte_carlo(scenario, runs=4, workers=1, batch=0), "batch")
+    _refused(lambda: sm.monte_carlo(scenario, runs=4, workers=1, keep_trajectories=-1), "keep_trajectories")
+    _refused(lambda: sm.run_case(None), "case")
+    by_name = sm.run_case("academic", runs=3, steps=4, workers=1).document
+    by_case = sm.run_case(sm.builtin_case("academic"), runs=3, steps=4, workers=1).document
+    assert by_name["constraints"] == by_case["constraints"]

@@ -313,7 +313,20 @@ def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tupl
     >>> bool(abs(1 + K[0, 0]) < 1)                      # A + B K is stable
     True
     """
-    P = sla.solve_discrete_are(A, B, Q, R)
+    from ._checks import weight_matrix
+
+    A = as_matrix("A", A)
+    n = A.shape[0]
+    if A.shape != (n, n):
+        raise InputError("A", f"must be square, has shape {A.shape}")
+    B = as_matrix("B", B, n)
+    Q = weight_matrix("Q", Q, n, definite=False)
+    R = weight_matrix("R", R, B.shape[1], definite=True)
+    try:
+        P = sla.solve_discrete_are(A, B, Q, R)
+    except (np.linalg.LinAlgError, ValueError):
+        raise InputError("Q", "the LQ problem has no stabilising solution: (A, B) not stabilisable or (Q, A) "
+                         "not detectable") from None
     K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
     return K, P
 

@@ -245,7 +245,7 @@ class BlockNoise(NoiseModel):
     def bound(self) -> float:
         return float(max(p.bound for p in self.parts))
 
-    def sample(self, rng, size):
+    def _draw(self, rng, size):
         return np.hstack([p.sample(rng, size) for p in self.parts])
 
     def projection_terms(self, a):

@@ -209,6 +209,14 @@ class NoiseModel:
         numpy.ndarray
             Shape (size, n_w), one draw per row.
         """
+        if not isinstance(rng, np.random.Generator):
+            raise InputError("rng", f"must be a numpy.random.Generator (numpy.random.default_rng(seed)), got "
+                             f"{type(rng).__name__}")
+        if isinstance(size, (bool, np.bool_)) or not isinstance(size, (int, np.integer)) or size < 0:
+            raise InputError("size", f"must be a whole number >= 0, got {size!r}")
+        return self._draw(rng, int(size))
+
+    def _draw(self, rng: np.random.Generator, size: int) -> np.ndarray:
         raise NotImplementedError  # pragma: no cover
 
     def projection_terms(self, a: np.ndarray) -> list[tuple[float, ScalarLaw]]:
@@ -257,7 +265,7 @@ class GaussianNoise(NoiseModel):
         self.cov = check_covariance("cov", cov)
         self._L = _psd_factor(self.cov)
 
-    def sample(self, rng, size):
+    def _draw(self, rng, size):
         return rng.standard_normal((size, self.dim)) @ self._L.T
 
     def projection_terms(self, a):
@@ -297,7 +305,7 @@ class StudentTNoise(NoiseModel):
             raise InputError("df", f"must be > 2 for the covariance to exist, got {self.df:g}")
         self._L = _psd_factor(self.cov)
 
-    def sample(self, rng, size):
+    def _draw(self, rng, size):
         z = rng.standard_normal((size, self.dim)) @ self._L.T
         g = rng.chisquare(self.df, size=(size, 1))
         return z * np.sqrt((self.df - 2) / g)
@@ -369,7 +377,7 @@ class UniformNoise(_ProductNoise):
     def _law(self, v):
         return UniformLaw(float(np.sqrt(3 * v)))
 
-    def sample(self, rng, size):
+    def _draw(self, rng, size):
         b = self.component_bounds()
         return rng.uniform(-1.0, 1.0, (size, self.dim)) * b
 
@@ -404,7 +412,7 @@ class TriangularNoise(_ProductNoise):
     def _law(self, v):
         return TriangularLaw(float(np.sqrt(6 * v)))
 
-    def sample(self, rng, size):
+    def _draw(self, rng, size):
         b = self.component_bounds()
         return rng.triangular(-1.0, 0.0, 1.0, (size, self.dim)) * b
 
@@ -442,7 +450,7 @@ class TruncatedGaussianNoise(_ProductNoise):
     def _law(self, v):
         return TruncatedNormalLaw(truncated_normal_sigma(v, self._given_bound), self._given_bound)
 
-    def sample(self, rng, size):
+    def _draw(self, rng, size):
         out = np.zeros((size, self.dim))
         for l, law in enumerate(self.laws):
             if law is None:
@@ -494,7 +502,7 @@ class EmpiricalNoise(NoiseModel):
     def component_bounds(self):
         return np.max(np.abs(self.samples), axis=0)
 
-    def sample(self, rng, size):
+    def _draw(self, rng, size):
         return self.samples[rng.integers(0, self.samples.shape[0], size)]
 
     def projection_terms(self, a):

@@ -279,8 +279,9 @@ def run_case(case: Case, method: str | None = None, *, runs: int | None = None, 
 
     Parameters
     ----------
-    case : Case
-        From :func:`load_case_file`, :func:`builtin_case` or :func:`resolve_case`.
+    case : Case or str
+        From :func:`load_case_file`, :func:`builtin_case` or :func:`resolve_case`; a string is a built-in case's
+        name or a case file's path (as ``stochmpc run CASE``).
     method : str, optional
         A method of ``stochmpc methods``; the case's ``[controller] method`` by default.
     runs, steps, seed : int, optional
@@ -317,6 +318,14 @@ def run_case(case: Case, method: str | None = None, *, runs: int | None = None, 
 
     from .provenance import case_sha256, provenance
 
+    if isinstance(case, (str, os.PathLike)):
+        from . import resolve_case
+
+        case = resolve_case(str(case))             # a built-in name or a case file, as on the command line
+    elif not isinstance(case, Case):
+        raise InputError("case", "must be a Case (builtin_case, load_case_file, case_from_dict) or a built-in "
+                         f"case's name, got {type(case).__name__}")
+    keep_trajectories = as_int("keep_trajectories", keep_trajectories, minimum=0)
     method = method or case.controller.method
     t0 = time.perf_counter()
     design, scenario = scenario_for(case, method, steps, agents_on_dask)

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._checks import as_state
-from ..constraints import ChanceConstraint, named_rows
+from .._checks import MAX_STEPS, InputError, as_int, as_state, weight_matrix
+from ..constraints import ChanceConstraint, check_dimensions, named_rows
 from ..control.base import Controller
 from ..model import LinearSystem, Preview, as_linear_system
 from ..noise import NoiseModel
@@ -88,10 +88,22 @@ class Scenario:
         object.__setattr__(self, "constraints", named_rows(self.constraints, self.system))
         # a (n, 1) column start is the same state; any other shape is refused here, not deep inside a run
         object.__setattr__(self, "x0", as_state("x0", self.x0, self.system.n))
+        check_dimensions(list(self.constraints), self.system, self.noise)
+        if not callable(self.controller_factory):
+            raise InputError("controller_factory", "must be a function that returns a fresh controller")
+        object.__setattr__(self, "steps", as_int("steps", self.steps, minimum=1, maximum=MAX_STEPS))
+        object.__setattr__(self, "constraints_from", as_int("constraints_from", self.constraints_from, minimum=0))
+        n, m = self.system.n, self.system.m
+        object.__setattr__(self, "Q", weight_matrix("Q", self.Q, n, definite=False))
+        object.__setattr__(self, "R", weight_matrix("R", self.R, m, definite=False))
+        if self.measurement_noise is not None and not isinstance(self.measurement_noise, NoiseModel):
+            raise InputError("measurement_noise", "must be a noise model (stochmpc.make_noise) or None")
+        if self.preview is not None and not isinstance(self.preview, Preview):
+            raise InputError("preview", "must be a stochmpc.Preview or None")
         if self.input_limits is not None:
             lo, hi = (np.broadcast_to(np.asarray(v, dtype=float), (self.system.m,)).copy() for v in self.input_limits)
             if np.any(lo > hi):
-                raise ValueError("input_limits: a lower limit lies above its upper limit")
+                raise InputError("input_limits", "a lower limit lies above its upper limit")
             object.__setattr__(self, "input_limits", (lo, hi))
 
     def run(self, seed: np.random.SeedSequence, keep_trajectory: bool = False) -> RunRecord:

@@ -431,7 +431,8 @@ def monte_carlo(scenario: Scenario, runs: int, seed: int = 0, *, workers: int | 
     """
     runs = as_int("runs", runs, minimum=1)
     seed = as_int("seed", seed, minimum=0)
-    keep = int(keep_trajectories)
+    keep = as_int("keep_trajectories", keep_trajectories, minimum=0)
+    batch = as_int("batch", batch, minimum=1)
     workers = (os.cpu_count() or 1) if workers is None else as_int("workers", workers, minimum=1)
     bar = _progress(runs, progress)
     result = MonteCarloResult.empty(scenario, seed, runs)
