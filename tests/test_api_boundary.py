@@ -158,3 +158,27 @@ def test_noise_draws_lqr_and_campaign_arguments_are_checked(academic):
     by_name = sm.run_case("academic", runs=3, steps=4, workers=1).document
     by_case = sm.run_case(sm.builtin_case("academic"), runs=3, steps=4, workers=1).document
     assert by_name["constraints"] == by_case["constraints"]
+
+
+def test_toolkit_networks_and_agents_name_what_is_wrong():
+    from stochmpc.chance.tightening import gaussian_tightening, linearised_bound
+
+    noise = sm.make_noise("gaussian", cov=np.eye(2))
+    assert gaussian_tightening([1.0, 0.0], np.eye(2), noise, 0.1) == pytest.approx(1.2815515655446004)
+    _refused(lambda: gaussian_tightening([np.nan, 0.0], np.eye(2), noise, 0.1), "g")
+    _refused(lambda: gaussian_tightening([1.0, 0.0], np.ones((2, 3)), noise, 0.1), "E_i")
+    _refused(lambda: gaussian_tightening([1.0, 0.0], np.eye(2), None, 0.1), "noise")
+    _refused(lambda: linearised_bound(1.0, float("nan"), 0.2), "f")
+    _refused(lambda: sm.box_constraints("state", [-1.0, -1.0], [1.0, 1.0], 0.1, names=("a",)), "names")
+    _refused(lambda: sm.ChanceConstraint("state", [1.0, 0.0], 1.0, 0.1, name=3), "name")
+    _refused(lambda: sm.Network([1, 2]), "agents[0]")
+    _refused(lambda: sm.BlockNoise([1, 2]), "parts")
+    _refused(lambda: sm.design_dpsmpc(None), "network")
+    case = sm.builtin_case("four-tank")
+    from stochmpc.cases.runner import scenario_for
+
+    _, scenario = scenario_for(case, "dpsmpc")
+    agents = [f() for f in scenario.agent_factories]
+    first = agents[0]
+    _refused(lambda: first.step(np.zeros(first.design.n), None), "inbox")
+    _refused(lambda: first.step(np.zeros(first.design.n), [1, 2]), "inbox")

@@ -42,6 +42,8 @@ class ChanceConstraint:
                              "scaling mistake")
         object.__setattr__(self, "b", b)
         object.__setattr__(self, "p", check_probability("p", self.p))
+        if not isinstance(self.name, str):
+            raise InputError("name", f"must be a string, got {type(self.name).__name__}")
         if not self.name:
             object.__setattr__(self, "name", describe(self.kind, a, self.b))
 
@@ -134,6 +136,10 @@ def box_constraints(kind: str, lower: ArrayLike | None, upper: ArrayLike | None,
     up = _bound_vector("upper", upper, size, np.inf)
     if np.any(lo > up):
         raise InputError("lower", "must not exceed upper")
+    if names is not None:
+        if isinstance(names, str) or len(names) != size:
+            raise InputError("names", f"must name each of the {size} entries, got "
+                             f"{1 if isinstance(names, str) else len(names)}")
     for i in range(size):
         e = np.zeros(size)
         e[i] = 1.0

@@ -90,6 +90,10 @@ class _Agents:
         agents = tuple(self.agents)
         if not agents:
             raise InputError("agents", "a network needs at least one agent")
+        kind = TrackingSubsystem if isinstance(self, InteractionNetwork) else Subsystem
+        for k, a in enumerate(agents):
+            if not isinstance(a, kind):
+                raise InputError(f"agents[{k}]", f"must be a {kind.__name__}, got {type(a).__name__}")
         index = {}
         for k, a in enumerate(agents):
             if a.name in index:
@@ -238,6 +242,8 @@ class BlockNoise(NoiseModel):
 
     def __init__(self, parts: Sequence[NoiseModel]) -> None:
         self.parts = list(parts)
+        if not self.parts or not all(isinstance(p, NoiseModel) for p in self.parts):
+            raise InputError("parts", "must be a non-empty list of noise models (stochmpc.make_noise)")
         self.cov = sla.block_diag(*[p.cov for p in self.parts])
         self._cuts = np.cumsum([0] + [p.dim for p in self.parts])
 

@@ -54,6 +54,8 @@ def joint_probability_gaussian(means, stds) -> float:
     """P{z_i >= 0 for all i} for independent z_i ~ N(mean_i, std_i^2)."""
     m = as_vector("means", means)
     s = as_vector("stds", stds, m.size)
+    if np.any(s <= 0):
+        raise InputError("stds", "must be > 0 (standard deviations)")
     return float(np.prod(special.ndtr(m / s)))
 
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import special
 
-from .._checks import InputError
+from .._checks import InputError, as_int, as_scalar
 from ..noise import NormalLaw, ScalarLaw
 
 Term = tuple[float, ScalarLaw]
@@ -118,8 +118,10 @@ def sum_quantile(terms: list[Term], level: float, points: int = DEFAULT_POINTS) 
     Closed form (2.23) when every term is Gaussian; otherwise the lattice convolution
     described in the module docstring, returned as a conservative upper bound.
     """
+    level = as_scalar("level", level)
     if not 0.0 < level < 1.0:
         raise InputError("level", f"must lie in (0, 1), got {level:g}")
+    points = as_int("points", points, minimum=2)
     terms = [(c, law) for c, law in terms if c != 0.0 and law.std > 0.0]
     if not terms:
         return QuantileResult(0.0, 0.0)
@@ -137,6 +139,9 @@ def cumulative_quantiles(step_terms: list[list[Term]], level: float,
     Entry 0 is 0 (no noise yet). Used for the tightening tables of fixed-gain p-SMPC, where
     the error after J steps is sum_{i<J} Phi^i Bw w_i.
     """
+    level = as_scalar("level", level)
+    if not 0.0 < level < 1.0:
+        raise InputError("level", f"must lie in (0, 1), got {level:g}")
     out = np.zeros(len(step_terms) + 1)
     flat = [t for terms in step_terms for t in terms if t[0] != 0.0 and t[1].std > 0.0]
     if not flat:

@@ -8,23 +8,28 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._checks import InputError, as_scalar, check_probability
+from .._checks import InputError, as_matrix, as_scalar, as_vector, check_probability
 from ..noise import NoiseModel
 from .ffunc import f_factor
 from .quantile import QuantileResult, sum_quantile
 
 
-def _weights(g: np.ndarray, E_i: np.ndarray) -> np.ndarray:
-    g = np.asarray(g, dtype=float).ravel()
-    E_i = np.atleast_2d(np.asarray(E_i, dtype=float))
+def _weights(g: np.ndarray, E_i: np.ndarray, noise: NoiseModel) -> np.ndarray:
+    g = as_vector("g", np.ravel(g) if isinstance(g, np.ndarray) else g, limit=None)
+    E_i = as_matrix("E_i", np.atleast_2d(E_i) if isinstance(E_i, np.ndarray) else E_i, limit=None)
     if E_i.shape[0] != g.size:
         raise InputError("E_i", f"must have {g.size} rows to match g, has {E_i.shape[0]}")
+    if not isinstance(noise, NoiseModel):
+        raise InputError("noise", "must be a noise model (stochmpc.make_noise)")
+    if E_i.shape[1] % noise.dim:
+        raise InputError("E_i", f"must have a multiple of the noise's {noise.dim} columns (one block per step), "
+                         f"has {E_i.shape[1]}")
     return E_i.T @ g
 
 
 def worst_case_tightening(g, E_i, noise: NoiseModel) -> float:
     """max over w in W^N of g' E_i w, (2.21); finite only for bounded noise."""
-    v = _weights(g, E_i)
+    v = _weights(g, E_i, noise)
     bounds = np.tile(noise.component_bounds(), v.size // noise.dim)
     if np.any(np.isinf(bounds[v != 0])):
         raise InputError("noise", f"worst-case tightening (2.21) needs bounded noise; {noise.kind} is unbounded")
@@ -33,7 +38,7 @@ def worst_case_tightening(g, E_i, noise: NoiseModel) -> float:
 
 def variance_of(g, E_i, noise: NoiseModel) -> float:
     """g' E_i diag(W, ..., W) E_i' g."""
-    v = _weights(g, E_i).reshape(-1, noise.dim)
+    v = _weights(g, E_i, noise).reshape(-1, noise.dim)
     return float(np.einsum("ki,ij,kj->", v, noise.cov, v))
 
 
@@ -49,7 +54,7 @@ def cantelli_tightening(g, E_i, noise: NoiseModel, p: float) -> float:
 
 def quantile_terms(g, E_i, noise: NoiseModel) -> list:
     """g' E_i w as independent scalar terms (one block of n_w weights per time step)."""
-    v = _weights(g, E_i).reshape(-1, noise.dim)
+    v = _weights(g, E_i, noise).reshape(-1, noise.dim)
     return [t for row in v if np.any(row) for t in noise.projection_terms(row)]
 
 
@@ -85,6 +90,7 @@ def linearised_bound(bound: float, f: float, epsilon: float) -> tuple[float, flo
     Returns ``(offset, slope)``: rhs = offset - slope * (b' X b).
     """
     bound = as_scalar("bound", bound)
+    f = as_scalar("f", f, nonnegative=True)
     epsilon = as_scalar("epsilon", epsilon)
     if bound <= 0:
         raise InputError("bound", f"the linearisation (3.10) needs a bound > 0 (origin inside), got {bound:g}")

@@ -320,6 +320,8 @@ class DPSMPCAgent(RemoteStep):
         """The neighbours' X~_{t+N-1}, in N_i order; anything else in the inbox is refused."""
         got = {}
         me, step = self.index, self.t - 1
+        if not isinstance(inbox, (list, tuple)) or not all(isinstance(m, Message) for m in inbox):
+            raise InputError("inbox", f"agent {self.name!r}: must be a list of Messages (what the neighbours sent)")
         for msg in inbox:
             if msg.receiver != me:
                 raise InputError("inbox", f"agent {self.name!r} got a message addressed to agent {msg.receiver}")

@@ -934,6 +934,8 @@ def design_dpsmpc(network: Network, Q: ArrayLike | Sequence[ArrayLike] = 1.0, R:
     (10, ('tank12', 'tank34'))
     >>> agents = [sm.DPSMPCAgent(a) for a in design.agents]
     """
+    if not isinstance(network, Network):
+        raise InputError("network", "must be a stochmpc.Network of Subsystems")
     t_start = time.perf_counter()
     timings = {}
     N = as_int("controller.horizon", N, minimum=1, maximum=MAX_HORIZON)

@@ -410,7 +410,12 @@ class SDPCAgent(RemoteStep):
         me, last, heard = self.index, self.t - 1, self._heard
         self._stacked = None                                   # the heard plans change: stacked again when asked
         size = 2 + 5 * (self.design.N + 1) + 1
-        for sender, receiver, step, _, values in inbox:
+        if not isinstance(inbox, (list, tuple)):
+            raise InputError("inbox", f"robot {self.name!r}: must be a list of Messages (what the others broadcast)")
+        for msg in inbox:
+            if not isinstance(msg, tuple) or len(msg) != 5:
+                raise InputError("inbox", f"robot {self.name!r} got {type(msg).__name__}, not a Message")
+            sender, receiver, step, _, values = msg
             if receiver != me or sender == me or step != last or len(values) != size:
                 self._refuse(sender, receiver, step, values)
             arr = getattr(values, "array", None)                 # Numbers: the sender's array, no conversion
