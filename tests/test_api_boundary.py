@@ -182,3 +182,18 @@ def test_toolkit_networks_and_agents_name_what_is_wrong():
     first = agents[0]
     _refused(lambda: first.step(np.zeros(first.design.n), None), "inbox")
     _refused(lambda: first.step(np.zeros(first.design.n), [1, 2]), "inbox")
+
+
+def test_controller_options_and_the_router_are_checked(academic):
+    from stochmpc.sim.network import Router
+
+    system, noise, cons = academic
+    tube = sm.design_tsmpc(system, noise, cons, 1.0, 1.0, 5, bound=0.3)
+    robust = sm.design_robust(system, sm.make_noise("uniform", cov=np.eye(2) / 144), cons, 1.0, 1.0, 5)
+    _refused(lambda: sm.TubeMPC(tube, hard_inputs=(5,)), "hard_inputs")
+    _refused(lambda: sm.RobustMPC(robust, hard_inputs=(-7,)), "hard_inputs")
+    _refused(lambda: sm.TubeMPC(tube, soften="yes"), "soften")
+    _refused(lambda: sm.FixedGainPSMPC(sm.design_psmpc(system, noise, cons, 1.0, 1.0, 5), explicit_regions="no"),
+             "explicit_regions")
+    _refused(lambda: Router([[5], [0]]), "allowed[0]")
+    _refused(lambda: Router([[1], [0]]).route([[]]), "outboxes")

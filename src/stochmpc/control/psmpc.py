@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import InputError, as_int, measured_state
+from .._checks import InputError, as_flag, as_int, measured_state
 from ..design.psmpc import PSMPCDesign
 from ..model import Preview
 from .base import InfeasibleStart, StepInfo, accept_design, adopt_offline
@@ -344,7 +344,7 @@ class FixedGainPSMPC(_PSMPCBase):
                  reset_policy: str = "cost", explicit_regions: bool = True) -> None:
         if getattr(design, "variant", None) not in ("fixed", "of-fixed"):
             raise InputError("design", "psmpc-fixed needs a design with variant='fixed'")
-        self.explicit_regions = bool(explicit_regions)
+        self.explicit_regions = as_flag("explicit_regions", explicit_regions)
         super().__init__(design, constraints_from, preview, reset_policy)
         # S2 in a workspace of its own: each problem warm-starts from its own last active set
         self._qp_predict = ParametricQP(self._H, self._G)

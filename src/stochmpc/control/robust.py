@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import as_int, measured_state
+from .._checks import InputError, as_int, measured_state
 from ..design.robust import RobustDesign
 from .base import InfeasibleStart, StepInfo, accept_design
 from .qp import INF, ParametricQP, condensed_cost, prediction_matrices
@@ -42,6 +42,8 @@ class RobustMPC:
 
     def __init__(self, design: RobustDesign, constraints_from: int = 0, hard_inputs: tuple = ()) -> None:
         self.design = accept_design(design, RobustDesign, "stochmpc.design.robust.design_robust")
+        if any(not 0 <= int(i) < design.m for i in hard_inputs):
+            raise InputError("hard_inputs", f"input indices must lie in 0..{design.m - 1}, got {list(hard_inputs)}")
         self._hard = bool(len(hard_inputs))
         self.constraints_from = as_int("constraints_from", constraints_from, minimum=0)
         self._build()

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import as_int, measured_state
+from .._checks import InputError, as_flag, as_int, measured_state
 from ..design.tube import AverageViolationDesign, TubeDesign
 from ..model import Preview
 from .base import InfeasibleStart, StepInfo, accept_design, adopt_offline
@@ -57,11 +57,13 @@ class TubeMPC:
                  soften: bool | None = None, explicit_regions: bool = True, hard_inputs: tuple = ()) -> None:
         self.design = accept_design(design, self.design_type, f"stochmpc.design.tube.design_{self.method}")
         self._hard = np.array(sorted(set(int(i) for i in hard_inputs)), dtype=int)
+        if np.any((self._hard < 0) | (self._hard >= design.m)):
+            raise InputError("hard_inputs", f"input indices must lie in 0..{design.m - 1}, got {self._hard.tolist()}")
         self.constraints_from = as_int("constraints_from", constraints_from, minimum=0)
         d = design
         # without a terminal set nothing guarantees feasibility: soften the state rows rather than
         # apply a stale plan (default); with one, infeasibility means noise beyond the bound
-        soften = len(d.terminal_h) == 0 if soften is None else bool(soften)
+        soften = len(d.terminal_h) == 0 if soften is None else as_flag("soften", soften)
         adopt_offline(self, "tube", self._build_offline)
         self.preview = preview
         self._preview = None
@@ -71,7 +73,7 @@ class TubeMPC:
         self._soft_qp = None
         self.soften = soften
         # t-SMPC's table is fixed, so its solves have critical regions (av-SMPC rewrites its rows)
-        self.explicit_regions = bool(explicit_regions)
+        self.explicit_regions = as_flag("explicit_regions", explicit_regions)
         self._use_regions = (self.explicit_regions and preview is None and self._regions is not None
                              and type(self)._rhs is TubeMPC._rhs and type(self)._observe is TubeMPC._observe)
         self.region_hits = 0

@@ -38,6 +38,11 @@ class Router:
 
     def __init__(self, allowed: Sequence[Iterable[int]]) -> None:
         self.allowed = [frozenset(int(h) for h in a) for a in allowed]
+        M = len(self.allowed)
+        for j, a in enumerate(self.allowed):
+            if any(not 0 <= h < M or h == j for h in a):
+                raise InputError(f"allowed[{j}]", f"agent {j} may send only to other agents 0..{M - 1}, got "
+                                 f"{sorted(a)}")
         self.messages = 0
         self.floats = 0
 
@@ -45,6 +50,8 @@ class Router:
         """Inboxes of the next step from this step's outboxes (refusing any message off the graph)."""
         inboxes = [[] for _ in self.allowed]
         count = floats = 0
+        if len(outboxes) != len(self.allowed):
+            raise InputError("outboxes", f"one per agent: {len(self.allowed)} expected, got {len(outboxes)}")
         for j, (out, allowed) in enumerate(zip(outboxes, self.allowed)):
             for msg in out:
                 if msg.sender != j:
