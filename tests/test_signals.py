@@ -120,7 +120,7 @@ def test_a_python_scenario_names_default_rows_with_the_signal_names():
     s = LinearSystem(np.eye(2), np.ones((2, 1)), state_names=["position", "velocity"])
     rows = (ChanceConstraint("state", [1.0, 0.0], 1.0, 0.1), ChanceConstraint("state", [0.0, 1.0], 1.0, 0.1, "mine"),
             ChanceConstraint("input", [1.0], 1.0, 0.1))
-    sc = Scenario(s, GaussianNoise(np.eye(2)), rows, None, np.zeros(2), 3, np.eye(2), np.eye(1))
+    sc = Scenario(s, GaussianNoise(np.eye(2)), rows, lambda: None, np.zeros(2), 3, np.eye(2), np.eye(1))
     assert [c.name for c in sc.constraints] == ["position <= 1", "mine", "u0 <= 1"]
     assert [c.name for c in box_constraints("state", [-1, -2], [1, 2], 0.1, 2, ["p", "v"])] == \
         ["p <= 1", "-p <= 1", "v <= 2", "-v <= 2"]
