@@ -197,3 +197,18 @@ def test_controller_options_and_the_router_are_checked(academic):
              "explicit_regions")
     _refused(lambda: Router([[5], [0]]), "allowed[0]")
     _refused(lambda: Router([[1], [0]]).route([[]]), "outboxes")
+
+
+def test_remaining_kinds_and_variants_are_named(saved, tmp_path):
+    design, _ = saved
+    _refused(lambda: sm.make_noise("gaussian", cov=1.0, dim=0), "dim")
+    _refused(lambda: sm.make_noise("gaussian", cov=1.0, dim=True), "dim")
+    _refused(lambda: sm.Subsystem("x", [[0.9]], [[0.1]], None), "noise")
+    data = design.to_dict()
+    data["variant"] = "nope"
+    _refused(lambda: sm.PSMPCDesign.from_dict(data), "design.variant")
+    _refused(lambda: sm.PSMPCDesign.load(5), "path")
+    system = sm.LinearSystem(A=[[1.6, 1.1], [-0.7, 1.2]], B=[[1.0], [1.0]])
+    uniform = sm.make_noise("uniform", cov=np.eye(2) / 144)
+    _refused(lambda: sm.design_robust(system, uniform, sm.box_constraints("input", [-2.0], [2.0], 0.1), 1.0, 1.0, 5,
+                                      bound="x"), "disturbance_bound")

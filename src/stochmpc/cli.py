@@ -383,7 +383,8 @@ def _save_trajectories(path, runs) -> None:
         arrays[f"violations_{r.method}"] = np.array([rec.violations for rec in recs])
     try:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(path, **arrays)
+        with open(path, "wb") as f:         # the path as given (numpy would add .npz to a name without it)
+            np.savez_compressed(f, **arrays)
     except OSError as err:
         raise InputError("--save-trajectories", f"cannot write {path} ({err.strerror})") from None
 

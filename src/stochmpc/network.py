@@ -53,6 +53,11 @@ class Subsystem(Dimensions):
         system = LinearSystem(self.A, self.B, self.Bw)   # validates shapes
         for k in ("A", "B", "Bw"):
             object.__setattr__(self, k, getattr(system, k))
+        if not isinstance(self.noise, NoiseModel):
+            raise InputError("noise", "must be a noise model (stochmpc.make_noise)")
+        if not isinstance(self.constraints, (list, tuple)) or not all(
+                isinstance(c, ChanceConstraint) for c in self.constraints):
+            raise InputError("constraints", "must be a list of ChanceConstraint (stochmpc.box_constraints, ...)")
         if self.noise.dim != system.nw:
             raise InputError("noise.cov", f"must be {system.nw}x{system.nw} (columns of Bw), is "
                              f"{self.noise.dim}x{self.noise.dim}")

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy import optimize, special
 
-from ._checks import InputError, as_matrix, as_scalar, check_covariance
+from ._checks import InputError, as_int, as_matrix, as_scalar, check_covariance
 
 DISTRIBUTIONS = ("gaussian", "truncated-gaussian", "uniform", "triangular", "student-t", "empirical")
 
@@ -566,6 +566,8 @@ def make_noise(distribution: str, cov: ArrayLike | None = None, bound: float | N
         return EmpiricalNoise(samples)
     if cov is None:
         raise InputError("cov", f"is required for {distribution} noise")
+    if dim is not None:
+        dim = as_int("dim", dim, minimum=1)
     cov = check_covariance("cov", cov, dim)
     if distribution == "gaussian":
         return GaussianNoise(cov)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import zipfile
 from dataclasses import MISSING, fields
 from pathlib import Path
@@ -90,6 +91,9 @@ class PersistentDesign(Dimensions):
             kwargs[f.name] = arr
         if "N" in kwargs:
             kwargs["N"] = as_int("design.N", kwargs["N"], minimum=1)
+        known = getattr(cls, "KNOWN_VARIANTS", ())
+        if known and kwargs.get("variant") not in known:
+            raise InputError("design.variant", f"must be one of {', '.join(known)}, got {kwargs.get('variant')!r}")
         try:
             cls._fix_shapes(kwargs)
         except (ValueError, TypeError, IndexError, KeyError):
@@ -128,6 +132,8 @@ class PersistentDesign(Dimensions):
     def load(cls, path):
         """The design saved at ``path`` (``.npz`` or JSON); a file that is missing, cut short or not a design of this
         kind is refused naming ``path`` (or the field at fault)."""
+        if not isinstance(path, (str, os.PathLike)):
+            raise InputError("path", f"must be a file path, got {type(path).__name__}")
         path = Path(path)
         try:
             if path.suffix == ".npz":

@@ -53,6 +53,7 @@ class OutputFeedbackDesign(PSMPCDesign):
     input_mode: str = "probabilistic"     # §5.4.3 option for the input constraints
 
     FORMAT = "stochmpc.OutputFeedbackDesign/1"
+    KNOWN_VARIANTS = ("of-fixed", "of-optimised")
 
     def sigma_matrices(self):
         """(Phi, Psi) of (5.9) with the constant gains (5.39) (open-loop input: §5.4.3's modified Phi)."""

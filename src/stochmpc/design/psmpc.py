@@ -127,6 +127,7 @@ class PSMPCDesign(GainTables, PersistentDesign):
     noise: dict = field(default_factory=dict)
 
     FORMAT = "stochmpc.PSMPCDesign/1"
+    KNOWN_VARIANTS = ("fixed", "optimised")
     SCALAR_FIELDS = ("variant", "tightening", "noise", "measurement_noise", "N", "epsilon", "terminal_noise_scale",
                      "input_mode")
     JSON_FIELDS = ("noise", "measurement_noise")

@@ -56,7 +56,7 @@ class RobustDesign(PersistentDesign):
 def disturbance_bounds(noise: NoiseModel, bound=None) -> np.ndarray:
     """The box W: the user's ``bound`` (a number or one per component), else the noise's own support."""
     if bound is not None:
-        b = np.atleast_1d(np.asarray(bound, dtype=float))
+        b = as_vector("disturbance_bound", np.atleast_1d(bound) if np.ndim(bound) == 0 else bound)
         b = np.full(noise.dim, float(b[0])) if b.size == 1 else as_vector("disturbance_bound", b, noise.dim)
         if np.any(b < 0) or not np.all(np.isfinite(b)):
             raise InputError("disturbance_bound", "must be finite and >= 0")
