@@ -263,7 +263,7 @@ def as_flag(name: str, value: Any) -> bool:
 
 def measured_state(name: str, value: Any, size: int) -> np.ndarray:
     """:func:`as_state` with a fast path for what a closed loop passes: a float array of shape ``(size,)``, taken
-    as it is once it is finite (one dot product, about 0.3 us; NaN or inf would otherwise come back as an input of
+    as it is once it is finite (a sum of its entries, about 0.2 us; NaN or inf would otherwise come back as an input of
     NaN or, through a solver, a finite input that answers nothing). Anything else goes through :func:`as_state`:
     strings, booleans, columns, lists.
 
@@ -278,7 +278,10 @@ def measured_state(name: str, value: Any, size: int) -> np.ndarray:
     x: must contain only finite numbers
     """
     if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (size,):
-        if math.isfinite(value @ value) or np.isfinite(value).all():      # x'x overflows only beyond 1e154
+        # the sum is finite unless an entry is not (or the sum overflows, then the entries decide); for the few
+        # entries of a state, a Python sum of the list is ~0.2 us where any numpy reduction costs 0.6-3 us
+        total = sum(value.tolist()) if size <= 64 else float(value.dot(np.ones(size)))
+        if math.isfinite(total) or np.isfinite(value).all():
             return value
         raise InputError(name, "must contain only finite numbers")
     return as_state(name, value, size)
