@@ -265,3 +265,12 @@ def test_a_message_names_the_signal():
     with pytest.raises(ValueError) as err:
         case_from_dict(data)
     assert str(err.value) == "constraints[3].hard: the hard limits of input force leave no value: lower 3 > upper 2"
+
+
+def test_an_input_named_as_a_state_is_refused():
+    """A row "position <= 1" must say which signal it bounds: inputs and states have distinct names."""
+    with pytest.raises(ValueError, match=r"^input_names\[0\]: 'position' is also a state's name"):
+        LinearSystem(np.eye(2), np.ones((2, 1)), state_names=["position", "velocity"], input_names=["position"])
+    ok = LinearSystem(np.eye(2), np.ones((2, 1)), C=[[1.0, 0.0]], state_names=["position", "velocity"],
+                      input_names=["force"], output_names=["position"])       # an output may be the state it reads
+    assert ok.outputs == ("position",)

@@ -97,6 +97,12 @@ class LinearSystem(Dimensions):
                 if size is None:
                     raise InputError(k, "output names need the output matrix C")
                 object.__setattr__(self, k, check_names(k, getattr(self, k), size))
+        if self.state_names is not None and self.input_names is not None:
+            # a row "position <= 1" must say which signal it bounds
+            for i, v in enumerate(self.input_names):
+                if v in self.state_names:
+                    raise InputError(f"input_names[{i}]", f"{v!r} is also a state's name; inputs and states need "
+                                     "distinct names")
         for k, v in {"A": A, "B": B, "Bw": Bw, "C": C}.items():
             if v is not None:
                 v.setflags(write=False)
