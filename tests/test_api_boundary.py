@@ -212,3 +212,18 @@ def test_remaining_kinds_and_variants_are_named(saved, tmp_path):
     uniform = sm.make_noise("uniform", cov=np.eye(2) / 144)
     _refused(lambda: sm.design_robust(system, uniform, sm.box_constraints("input", [-2.0], [2.0], 0.1), 1.0, 1.0, 5,
                                       bound="x"), "disturbance_bound")
+
+
+def test_small_leftovers_of_the_fuzz_round():
+    _refused(lambda: sm.LinearSystem(np.zeros((0, 0)), np.zeros((0, 1))), "A")
+    _refused(lambda: sm.box_constraints("state", None, None, 0.1, size=0), "size")
+    net = sm.builtin_case("four-tank").network.network
+    assert [b.size for b in net.split(np.zeros(4))] == [2, 2]
+    _refused(lambda: net.split(np.zeros(3)), "x")
+    _refused(lambda: net.split(np.zeros(4), dim="q"), "dim")
+    _refused(lambda: net.influenced(-1), "j")
+    _refused(lambda: net.influenced(99), "j")
+    from stochmpc.network import CouplingConstraint
+
+    _refused(lambda: CouplingConstraint({"a": [1.0]}, 1.0, p=2.0), "p")
+    _refused(lambda: sm.run_case("academic", runs=2, steps=3, workers=1, log=5), "log")

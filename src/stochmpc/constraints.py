@@ -156,7 +156,7 @@ def _box_size(lower, upper, size) -> int:
     from ._checks import as_int
 
     if size is not None:
-        return as_int("size", size, minimum=0)
+        return as_int("size", size, minimum=1)
     given = {k: v for k, v in (("lower", lower), ("upper", upper)) if v is not None}
     if not given:
         raise InputError("size", "is needed when neither lower nor upper is given")

@@ -84,6 +84,8 @@ class LinearSystem(Dimensions):
     def __post_init__(self):
         A = as_matrix("A", self.A)
         n = A.shape[0]
+        if n == 0:
+            raise InputError("A", "a system needs at least one state")
         if A.shape[1] != n:
             raise InputError("A", f"must be square, got {A.shape[0]}x{A.shape[1]}")
         B = as_matrix("B", self.B, n, None)

@@ -16,7 +16,7 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-from ._checks import InputError, as_matrix
+from ._checks import InputError, as_matrix, as_scalar, as_vector
 from .constraints import ChanceConstraint
 from .model import Dimensions, LinearSystem
 from .noise import NoiseModel
@@ -125,7 +125,10 @@ class _Agents:
 
     def split(self, x: np.ndarray, dim: str = "n") -> list[np.ndarray]:
         """A collective vector cut into the agents' blocks."""
+        if dim not in ("n", "m", "nw", "p"):
+            raise InputError("dim", f"must be one of n, m, nw, p, got {dim!r}")
         off = self.offsets(dim)
+        x = as_vector("x", x, int(off[-1]))
         return [x[off[i]:off[i + 1]] for i in range(self.M)]
 
 
@@ -184,6 +187,8 @@ class Network(_Agents):
 
     def influenced(self, j: int) -> list[int]:
         """{i : A_ij != 0}: the agents whose dynamics agent j's state enters (j's out-neighbours)."""
+        if isinstance(j, (bool, np.bool_)) or not isinstance(j, (int, np.integer)) or not 0 <= j < self.M:
+            raise InputError("j", f"must be an agent index 0..{self.M - 1}, got {j!r}")
         return list(self._out[j])
 
     def block(self, i: int, j: int) -> np.ndarray:
@@ -362,6 +367,12 @@ class CouplingConstraint:
     l: float
     name: str = ""
     p: float = 0.0   # Chapter 8: the allowed violation probability p_l^c of (8.3c) (0: a hard constraint, Ch. 7)
+
+    def __post_init__(self):
+        p = as_scalar("p", self.p)
+        if not 0.0 <= p < 1.0:
+            raise InputError("p", f"must lie in [0, 1) (0: a hard constraint), got {p:g}")
+        object.__setattr__(self, "p", p)
 
 
 @dataclass(frozen=True, eq=False)

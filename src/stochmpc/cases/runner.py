@@ -326,6 +326,8 @@ def run_case(case: Case, method: str | None = None, *, runs: int | None = None, 
         raise InputError("case", "must be a Case (builtin_case, load_case_file, case_from_dict) or a built-in "
                          f"case's name, got {type(case).__name__}")
     keep_trajectories = as_int("keep_trajectories", keep_trajectories, minimum=0)
+    if log is not None and not callable(log):
+        raise InputError("log", "must be a function taking one line of text (print, logging.info, ...)")
     method = method or case.controller.method
     t0 = time.perf_counter()
     design, scenario = scenario_for(case, method, steps, agents_on_dask)
