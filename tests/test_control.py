@@ -188,3 +188,37 @@ def test_controllers_of_one_design_share_the_sdp_and_give_a_fresh_ones_numbers(d
         assert shared.info.strategy == fresh.info.strategy and shared.info.cost == fresh.info.cost
         x = system.step(x, u_shared, noise.sample(rng, 1)[0])
     assert shared.counts == fresh.counts and shared.counts["sdp"] > 0
+
+
+def test_controllers_built_in_one_thread_and_stepped_in_several_do_not_share_a_problem():
+    """The shared SDP is looked up by the thread that solves: four controllers built in this thread and solved at
+    the same time in four threads give exactly the plans they give one after the other."""
+    import threading
+
+    from stochmpc.cases import builtin_case
+    from stochmpc.cases.runner import scenario_for
+
+    _, sc = scenario_for(builtin_case("double-integrator"), "psmpc", 10)
+
+    def made(s):
+        c = sc.controller_factory()
+        c.use_closed_form = False
+        c.step(np.array(sc.x0, dtype=float) * (1 - 0.1 * s))
+        return c
+
+    def plans(c, out, key):
+        out[key] = [c._solve_predict(c._shifted_candidate(), 1).ubar.copy() for _ in range(3)]
+
+    alone = {}
+    for s in range(4):
+        plans(made(s), alone, s)
+    together = {}
+    controllers = [made(s) for s in range(4)]
+    threads = [threading.Thread(target=plans, args=(c, together, s)) for s, c in enumerate(controllers)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for s in range(4):
+        for a, b in zip(together[s], alone[s]):
+            np.testing.assert_array_equal(a, b)

@@ -7,10 +7,11 @@ new closed loop at time 0. Distributed schemes run one such object per agent.
 
 from __future__ import annotations
 
+import threading
 import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -128,6 +129,28 @@ def adopt_offline(controller, kind: str, build: Callable[[], None]) -> None:
     built = {name: value for name, value in controller.__dict__.items() if name not in before}
     # the entry goes with its design (ids are reused, so the weak reference also guards lookups)
     _OFFLINE[key] = (weakref.ref(design, lambda _ref, key=key: _OFFLINE.pop(key, None)), built)
+
+
+# mutable solver objects of controllers (cvxpy problems and their parameters), per design object and thread
+_PER_THREAD: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def per_thread(design, kind: str, build: Callable[[], Any]):
+    """``build()`` once per design object, ``kind`` and thread, looked up in the calling thread.
+
+    A campaign builds one controller per run; a parametric problem that costs a second to build and compile is
+    worth sharing between them. Its parameters are written before each solve and read right after, so controllers
+    that take turns in one thread may share it; controllers stepped at the same time in different threads must not,
+    whichever thread built them: the lookup is by the thread that solves, at the time it solves.
+    """
+    store = _PER_THREAD.get(design)
+    if store is None:
+        store = _PER_THREAD.setdefault(design, {})
+    key = (kind, threading.get_ident())
+    entry = store.get(key)
+    if entry is None:
+        entry = store[key] = build()
+    return entry
 
 
 def agent_state(x, n: int, who: str) -> np.ndarray:

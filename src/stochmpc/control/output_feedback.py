@@ -12,7 +12,6 @@ chosen by the same sequential procedure. The control law is (5.5), u = u_bar + K
 from __future__ import annotations
 
 import functools
-import threading
 import warnings
 
 import numpy as np
@@ -20,7 +19,7 @@ from numpy.typing import ArrayLike
 
 from .._checks import InputError, as_state, as_vector
 from ..design.output_feedback import OutputFeedbackDesign
-from .base import StepInfo, adopt_offline
+from .base import StepInfo, per_thread
 from .psmpc import FixedGainPSMPC, solve_compiled
 
 
@@ -189,17 +188,23 @@ class OptimisedOutputFeedbackPSMPC:
         Wbar = s2 * d.C @ d.P_estimation @ (s2 * d.C).T + 2.0 * d.V
         self._M_stationary = Zbar @ Wbar @ Zbar.T
         self._scale = self._scales()
-        # the two SDPs once per design, solver path and thread, not once per run (about 0.5 s each time): every
-        # solve puts every parameter and Clarabel starts cold, so a run's numbers do not depend on the runs before
-        key = repr((solver, REGULARISER, self.SOLVER_OPTIONS, self.RETRY_OPTIONS, threading.get_ident()))
-        adopt_offline(self, f"psmpc-of-sdp-{key}", self._build_problems)
+        self._problems_key = "psmpc-of-sdp-" + repr((solver, REGULARISER, self.SOLVER_OPTIONS, self.RETRY_OPTIONS))
+        _ = self._problems          # built and compiled in the constructing thread now, not inside its first step
         self.reset()
 
-    def _build_problems(self) -> None:
-        self._problems = {s: self._build(s) for s in ("reset", "predict")}
+    @property
+    def _problems(self) -> dict:
+        """The two SDPs of this design and solver path in the calling thread, not one pair per run (about 0.5 s
+        each time): every solve puts every parameter and Clarabel starts cold, so a run's numbers do not depend on
+        the runs before it (see :func:`.base.per_thread`)."""
+        return per_thread(self.design, self._problems_key, self._build_problems)
+
+    def _build_problems(self) -> dict:
+        problems = {s: self._build(s) for s in ("reset", "predict")}
         if self.solver == "fast":
-            for prob in self._problems.values():
-                self._compile_direct(prob)            # at construction: no compile inside a step
+            for prob in problems.values():
+                self._compile_direct(prob)
+        return problems
 
     def _scales(self) -> dict:
         """Typical magnitudes of the SDP's variables, from the design (all 1 on the ``legacy`` path).

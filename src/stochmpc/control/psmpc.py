@@ -27,9 +27,9 @@ with parameters x_bar_{t|t-1}, X_{t|t-1}.
 
 from __future__ import annotations
 
-import threading
 import warnings
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -37,7 +37,7 @@ from numpy.typing import ArrayLike
 from .._checks import InputError, as_flag, as_int, measured_state
 from ..design.psmpc import PSMPCDesign
 from ..model import Preview
-from .base import InfeasibleStart, StepInfo, accept_design, adopt_offline
+from .base import InfeasibleStart, StepInfo, accept_design, adopt_offline, per_thread
 from .qp import (
     INF,
     CriticalRegions,
@@ -754,29 +754,37 @@ class OptimisedGainPSMPC(_PSMPCBase):
         if preview is not None:
             raise InputError("preview", "psmpc (optimised gains) does not take a preview; use psmpc-fixed")
         super().__init__(design, constraints_from, None, reset_policy)
-        # one SDP per design (and thread): building it costs ~0.1 s and cvxpy's compilation on its first solve
-        # ~0.4 s, once per run before; every solve sets all three parameters and Clarabel starts cold, so a
-        # run's numbers do not depend on which runs used the problem before it
-        adopt_offline(self, f"psmpc-sdp-{threading.get_ident()}", self._build_sdp)
+        _ = self._s2                # built in the constructing thread now, not inside its first step
         H, F, _ = self._mean_cost_in_ubar()
         self._free_mean = -np.linalg.solve(H, F)              # unconstrained argmin of J_m: u = L x_bar_0
         self.counts = {"sdp": 0, "closed_form": 0}
 
-    def _build_sdp(self):
+    @property
+    def _s2(self) -> _S2Problem:
+        """The S2 SDP of this design in the calling thread. Building it costs ~0.1 s and cvxpy's compilation on its
+        first solve ~0.4 s, once per run before; every solve sets all three parameters and Clarabel starts cold,
+        so a run's numbers do not depend on which runs used the problem before it (see :func:`.base.per_thread`)."""
+        return per_thread(self.design, "psmpc-sdp", self._build_sdp)
+
+    @property
+    def _sdp(self):
+        return self._s2.problem
+
+    def _build_sdp(self) -> _S2Problem:
         import cvxpy as cp
 
         d = self.design
         n, m, N = d.n, d.m, d.N
-        self._p_xbar0 = cp.Parameter(n)
-        self._p_X0 = cp.Parameter((n, n), symmetric=True)
+        p_xbar0 = cp.Parameter(n)
+        p_X0 = cp.Parameter((n, n), symmetric=True)
         nr = len(d.state_bounds)
-        self._p_relax = cp.Parameter((N, max(nr, 1)), nonneg=True)
+        p_relax = cp.Parameter((N, max(nr, 1)), nonneg=True)
         ubar = cp.Variable((N, m))
-        X = [self._p_X0] + [cp.Variable((n, n), symmetric=True) for _ in range(N)]
+        X = [p_X0] + [cp.Variable((n, n), symmetric=True) for _ in range(N)]
         G = [cp.Variable((m, n)) for _ in range(N)]
         U = [cp.Variable((m, m), symmetric=True) for _ in range(N)]
         # the mean (3.16a) is condensed: x_bar_k = A^k x_bar_0 + sum_j A^{k-1-j} B u_bar_j (no equality rows)
-        xbar = [self._p_xbar0]
+        xbar = [p_xbar0]
         for k in range(N):
             xbar.append(d.A @ xbar[k] + d.B @ ubar[k])
         cons = []
@@ -788,7 +796,7 @@ class OptimisedGainPSMPC(_PSMPCBase):
             if k >= 1 and nr:                                                               # (3.10)
                 quad = cp.hstack([b @ X[k] @ b for b in d.state_rows])
                 cons.append(d.state_rows @ xbar[k] <= d.state_offset - cp.multiply(d.state_slope, quad)
-                            + self._p_relax[k, :nr])
+                            + p_relax[k, :nr])
             if len(d.input_rows):                                                           # (3.13)
                 quad = cp.hstack([c @ U[k] @ c for c in d.input_rows])
                 cons.append(d.input_rows @ ubar[k] <= d.input_offset - cp.multiply(d.input_slope, quad))
@@ -799,16 +807,15 @@ class OptimisedGainPSMPC(_PSMPCBase):
         # J_m (3.18) as one quadratic form in u_bar: x_bar_0 enters only linearly (and a constant)
         H, F, Y = self._mean_cost_in_ubar()
         u = cp.vec(ubar.T, order="F")
-        cost += 0.5 * cp.quad_form(u, H) + (F @ self._p_xbar0) @ u
+        cost += 0.5 * cp.quad_form(u, H) + (F @ p_xbar0) @ u
         cost += cp.trace(d.S @ X[N])
-        self._sdp = cp.Problem(cp.Minimize(cost), cons)
-        self._sdp_vars = (ubar, X, G)
-        self._p_relax.value = np.zeros(self._p_relax.shape)
-        self._p_xbar0.value = np.zeros(n)
-        self._p_X0.value = self._Wx.copy()
-        if not self._sdp.is_dcp(dpp=True):  # pragma: no cover - a construction error, not a user error
+        problem = cp.Problem(cp.Minimize(cost), cons)
+        p_relax.value = np.zeros(p_relax.shape)
+        p_xbar0.value = np.zeros(n)
+        p_X0.value = self._Wx.copy()
+        if not problem.is_dcp(dpp=True):  # pragma: no cover - a construction error, not a user error
             raise RuntimeError("the S2 problem is not DPP")
-        self._Ymean = Y
+        return _S2Problem(problem, (ubar, X, G), p_xbar0, p_X0, p_relax)
 
     def _mean_cost_in_ubar(self):
         """J_m = 0.5 u'Hu + (F x0)'u + x0'Y x0 with u = vec(u_bar_0..u_bar_{N-1}) and x_bar from A (not Phi)."""
@@ -823,7 +830,7 @@ class OptimisedGainPSMPC(_PSMPCBase):
 
     def _solve_sdp(self, options: dict) -> bool:
         """Solve S2 on Clarabel from cvxpy's compiled parametric program; True if optimal."""
-        return solve_compiled(self._sdp, options)
+        return solve_compiled(self._s2.problem, options)
 
     def _closed_form_predict(self, candidate: Plan, t: int) -> Plan | None:
         """The S2 optimum when the unconstrained minimiser with the Riccati gains satisfies every row, else None."""
@@ -843,17 +850,18 @@ class OptimisedGainPSMPC(_PSMPCBase):
                 self.counts["closed_form"] += 1
                 return plan
         self.counts["sdp"] += 1
-        self._p_xbar0.value = candidate.xbar0
-        self._p_X0.value = 0.5 * (candidate.X0 + candidate.X0.T)
-        relax = np.zeros(self._p_relax.shape)
+        sdp = self._s2                  # this thread's problem: parameters in, solve, values out, in one call
+        sdp.xbar0.value = candidate.xbar0
+        sdp.X0.value = 0.5 * (candidate.X0 + candidate.X0.T)
+        relax = np.zeros(sdp.relax.shape)
         for k in range(d.N):
             if t + k < self.constraints_from:
                 relax[k, :] = 1e6
-        self._p_relax.value = relax
+        sdp.relax.value = relax
         for options in self.ATTEMPTS:
             if not self._solve_sdp(options):
                 continue
-            ubar, X, G = self._sdp_vars
+            ubar, X, G = sdp.variables
             gains = np.array([G[k].value @ np.linalg.pinv(X[k].value if k else candidate.X0, hermitian=True)
                               for k in range(d.N)])
             ubar = np.array(ubar.value)
@@ -888,6 +896,16 @@ class OptimisedGainPSMPC(_PSMPCBase):
         if len(d.terminal_h) and np.any(d.terminal_H @ x > d.terminal_h + tol * np.maximum(1.0, np.abs(d.terminal_h))):
             return False
         return bool(np.linalg.eigvalsh(d.Xbar - X).min() >= -tol * max(1.0, np.abs(d.Xbar).max()))
+
+
+class _S2Problem(NamedTuple):
+    """psmpc's S2 SDP (3.30)-(3.31) and its parameters x_bar_0, X_0 and the rows' relaxation."""
+
+    problem: object
+    variables: tuple
+    xbar0: object
+    X0: object
+    relax: object
 
 
 class _PrimalOnly:

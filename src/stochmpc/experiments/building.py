@@ -213,8 +213,10 @@ def tradeoff_findings(points: dict, dominated: dict, margins: dict, clipped: dic
         lines.append(f"* {label} lies {mg['mean']:+.3g} K h {_ci_text(mg['ci95'])} from robust MPC's front at its energy "
                      f"(below it in {mg['runs_below']} of {mg['runs']} runs).")
     over = {k: v for k, v in clipped.items() if v}
+    counted = any(v is not None for v in clipped.values())
     lines.append("* Asked beyond the heaters' range (fraction of heater-steps): " + (
-        ", ".join(f"{k} {v:.3g}" for k, v in over.items()) if over else "no point, at any step") + ".")
+        ", ".join(f"{k} {v:.3g}" for k, v in over.items()) if over else
+        "no point, at any step" if counted else "not counted (the simulator had no heater limits)") + ".")
     return "\nFindings of this run (computed from the rows above; intervals: t over the paired runs):\n" + "\n".join(lines)
 
 
