@@ -237,6 +237,8 @@ def as_gain(name: str, value: Any, m: int, n: int) -> np.ndarray:
         try:
             if np.ndim(value) == 1:
                 value = [list(value)]
+            elif np.shape(value) == (n, 1) and n > 1:          # a column of the one input's gains
+                value = np.asarray(value).T
         except ValueError:          # ragged: as_matrix names it
             pass
     return as_matrix(name, value, m, n)
@@ -257,6 +259,8 @@ def as_flag(name: str, value: Any) -> bool:
     terminal: must be True or False; got a string ('no')
     """
     if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)) and value in (0, 1):      # 0 and 1 as C and MATLAB users write them
         return bool(value)
     raise InputError(name, f"must be True or False; got {_describe(value)}")
 

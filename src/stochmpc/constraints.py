@@ -42,6 +42,8 @@ class ChanceConstraint:
                              "scaling mistake")
         object.__setattr__(self, "b", b)
         object.__setattr__(self, "p", check_probability("p", self.p))
+        if self.name is None:
+            object.__setattr__(self, "name", "")
         if not isinstance(self.name, str):
             raise InputError("name", f"must be a string, got {type(self.name).__name__}")
         if not self.name:
