@@ -222,3 +222,14 @@ def test_controllers_built_in_one_thread_and_stepped_in_several_do_not_share_a_p
     for s in range(4):
         for a, b in zip(together[s], alone[s]):
             np.testing.assert_array_equal(a, b)
+
+
+def test_the_cvxpy_reference_of_bench_solves_psmpc_s2_on_the_shared_problem():
+    """``stochmpc bench`` times our step against the same step in cvxpy, S2 on the controller's own SDP."""
+    from stochmpc.bench import _reference_times
+    from stochmpc.cases import builtin_case
+    from stochmpc.cases.runner import scenario_for
+
+    design, scenario = scenario_for(builtin_case("double-integrator"), "psmpc", 6)
+    times = _reference_times(design, scenario, 6)
+    assert times.shape == (6,) and np.all(times > 0)

@@ -95,7 +95,8 @@ def _reference_times(design, scenario, steps: int, rebuild: bool = False) -> np.
     solve_s1, _ = cvxpy_reset_problem(design, rebuild=rebuild)
     ctrl, visited = _replay(scenario, steps)
     solve_s1(visited[0][0])
-    sdp = getattr(ctrl, "_sdp", None)
+    shared = getattr(ctrl, "_s2", None)      # psmpc's S2 SDP in this thread (fixed gains have none)
+    sdp = None if shared is None else shared.problem
     out = []
     for x, s2 in visited:
         t0 = time.perf_counter()
@@ -103,7 +104,7 @@ def _reference_times(design, scenario, steps: int, rebuild: bool = False) -> np.
         if s2 is not None:
             cand, t = s2
             if sdp is not None:
-                ctrl._p_xbar0.value, ctrl._p_X0.value = cand.xbar0, 0.5 * (cand.X0 + cand.X0.T)
+                shared.xbar0.value, shared.X0.value = cand.xbar0, 0.5 * (cand.X0 + cand.X0.T)
                 sdp.solve(solver="CLARABEL")
             else:
                 solve_s1(cand.xbar0)   # fixed gains: S2 is the same QP from another vector
