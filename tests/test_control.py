@@ -177,7 +177,7 @@ def test_controllers_of_one_design_share_the_sdp_and_give_a_fresh_ones_numbers(d
     for _ in range(4):
         x = system.step(x, used.step(x), np.array([0.3, -0.2]))
     shared, fresh = OptimisedGainPSMPC(d), OptimisedGainPSMPC(dataclasses.replace(d))
-    assert shared._sdp is used._sdp and fresh._sdp is not used._sdp
+    assert shared._s2 is used._s2 and fresh._s2 is not used._s2
     rng = np.random.default_rng(7)
     x = np.array([4.2, -2.9, 0.4, -0.3])
     for c in (shared, fresh):

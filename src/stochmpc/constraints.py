@@ -177,8 +177,7 @@ def _bound_vector(name: str, value, size: int, default: float) -> np.ndarray:
 _UNCHECKED = object()
 
 
-def check_dimensions(constraints: list[ChanceConstraint], system: LinearSystem, noise=_UNCHECKED,
-                     noise_name: str = "noise") -> None:
+def check_dimensions(constraints: list[ChanceConstraint], system: LinearSystem, noise=_UNCHECKED) -> None:
     """The problem's objects are of their kinds, each constraint's a matches its variable's dimension and, when
     ``noise`` is given, its dimension is the system's n_w (the columns of Bw)."""
     from .noise import NoiseModel
@@ -187,9 +186,9 @@ def check_dimensions(constraints: list[ChanceConstraint], system: LinearSystem, 
         raise InputError("system", "must be a LinearSystem (stochmpc.LinearSystem)")
     if noise is not _UNCHECKED:
         if not isinstance(noise, NoiseModel):
-            raise InputError(noise_name, "must be a noise model (stochmpc.make_noise)")
+            raise InputError("noise", "must be a noise model (stochmpc.make_noise)")
         if noise.dim != system.nw:
-            raise InputError(f"{noise_name}.cov", f"must be {system.nw}x{system.nw} to match Bw, is "
+            raise InputError("noise.cov", f"must be {system.nw}x{system.nw} to match Bw, is "
                              f"{noise.dim}x{noise.dim}")
     if not isinstance(constraints, (list, tuple)) or not all(isinstance(c, ChanceConstraint) for c in constraints):
         raise InputError("constraints", "must be a list of ChanceConstraint (stochmpc.ChanceConstraint, "

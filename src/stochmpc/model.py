@@ -187,6 +187,11 @@ class LinearSystem(Dimensions):
 
         # a (n, 1) column would otherwise broadcast to (n, n); NaN would come back as a NaN state
         x, u, w = measured_state("x", x, self.n), measured_state("u", u, self.m), measured_state("w", w, self.nw)
+        return self.advance(x, u, w)
+
+    def advance(self, x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """:meth:`step` on flat float arrays the caller vouches for (a simulator's own states, inputs its
+        controllers admitted, its noise draws): the same arithmetic, without the boundary checks."""
         return self.A @ x + self.B @ u + self.Bw @ w
 
     def is_stabilisable(self, tol: float = 1e-9) -> bool:

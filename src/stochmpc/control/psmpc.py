@@ -766,10 +766,6 @@ class OptimisedGainPSMPC(_PSMPCBase):
         so a run's numbers do not depend on which runs used the problem before it (see :func:`.base.per_thread`)."""
         return per_thread(self.design, "psmpc-sdp", self._build_sdp)
 
-    @property
-    def _sdp(self):
-        return self._s2.problem
-
     def _build_sdp(self) -> _S2Problem:
         import cvxpy as cp
 

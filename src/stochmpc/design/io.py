@@ -103,51 +103,39 @@ class PersistentDesign(Dimensions):
         signals = data.get("signals")
         if signals is not None and not isinstance(signals, dict):
             raise InputError("design.signals", "must be a table of dt and signal names")
-        try:
-            design = cls(**kwargs)
-        except (TypeError, ValueError, AttributeError) as err:
-            if isinstance(err, InputError):
-                raise
-            raise InputError("design", f"not a consistent {cls.FORMAT} document ({err})") from None
-        return design.with_signals(signals or {})
+        return checked_build(cls.FORMAT, lambda: cls(**kwargs)).with_signals(signals or {})
 
     def save(self, path) -> None:
         """Write JSON (``.json``) or a NumPy archive (``.npz``, no pickled objects); the directory is made."""
-        path = Path(path)
+        path = _file_path(path)
         data = self.to_dict()
+        if path.suffix != ".npz":
+            write_json_document(path, data)
+            return
+        text = self.JSON_FIELDS + (("signals",) if "signals" in data else ())
+        arrays = {k: np.asarray(v) for k, v in data.items() if k not in text and v is not None}
+        for k in text:
+            arrays[k] = np.asarray(json.dumps(data.get(k)))
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            if path.suffix == ".npz":
-                text = self.JSON_FIELDS + (("signals",) if "signals" in data else ())
-                arrays = {k: np.asarray(v) for k, v in data.items() if k not in text and v is not None}
-                for k in text:
-                    arrays[k] = np.asarray(json.dumps(data.get(k)))
-                np.savez_compressed(path, **arrays)
-            else:
-                path.write_text(json.dumps(data))
+            np.savez_compressed(path, **arrays)
         except OSError as err:
-            raise InputError("path", f"cannot write {path} ({err.strerror or err})") from None
+            raise _write_error(path, err) from None
 
     @classmethod
     def load(cls, path):
         """The design saved at ``path`` (``.npz`` or JSON); a file that is missing, cut short or not a design of this
         kind is refused naming ``path`` (or the field at fault)."""
-        if not isinstance(path, (str, os.PathLike)):
-            raise InputError("path", f"must be a file path, got {type(path).__name__}")
-        path = Path(path)
+        path = _file_path(path)
+        if path.suffix != ".npz":
+            return cls.from_dict(read_json_document(path, cls.FORMAT))
         try:
-            if path.suffix == ".npz":
-                with np.load(path, allow_pickle=False) as z:
-                    data = {k: z[k].tolist() for k in z.files}
-                for k in cls.JSON_FIELDS + ("signals",):
-                    data[k] = json.loads(data[k]) if k in data else None
-            else:
-                data = json.loads(path.read_text())
-        except InputError:
-            raise
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k].tolist() for k in z.files}
+            for k in cls.JSON_FIELDS + ("signals",):
+                data[k] = json.loads(data[k]) if k in data else None
         except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as err:
-            reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err) or type(err).__name__
-            raise InputError("path", f"cannot read a {cls.FORMAT} design from {path} ({reason})") from None
+            raise _read_error(path, cls.FORMAT, err) from None
         return cls.from_dict(data)
 
 
@@ -165,27 +153,39 @@ def _check_plant_shapes(kwargs: dict) -> None:
 
 
 
-def read_json_document(path, what: str) -> dict:
-    """The JSON document at ``path``; a missing, unreadable or cut-short file is refused naming ``path``."""
-    path = Path(path)
+def _file_path(path) -> Path:
+    if not isinstance(path, (str, os.PathLike)):
+        raise InputError("path", f"must be a file path, got {type(path).__name__}")
+    return Path(path)
+
+
+def _read_error(path: Path, what: str, err: Exception) -> InputError:
+    reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err) or type(err).__name__
+    return InputError("path", f"cannot read a {what} design from {path} ({reason})")
+
+
+def _write_error(path: Path, err: OSError) -> InputError:
+    return InputError("path", f"cannot write {path} ({err.strerror or err})")
+
+
+def read_json_document(path, what: str):
+    """The JSON document at ``path``; a missing, unreadable or cut-short file is refused naming ``path`` (what it
+    holds is the ``from_dict`` of its design kind to check)."""
+    path = _file_path(path)
     try:
-        data = json.loads(path.read_text())
+        return json.loads(path.read_text())
     except (OSError, ValueError) as err:
-        reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
-        raise InputError("path", f"cannot read a {what} design from {path} ({reason})") from None
-    if not isinstance(data, dict):
-        raise InputError("design", f"must be a table (a {what} document), got {type(data).__name__}")
-    return data
+        raise _read_error(path, what, err) from None
 
 
 def write_json_document(path, data: dict) -> None:
     """``data`` as JSON at ``path`` (its directory made); an unwritable path is refused naming ``path``."""
-    path = Path(path)
+    path = _file_path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(data))
     except OSError as err:
-        raise InputError("path", f"cannot write {path} ({err.strerror or err})") from None
+        raise _write_error(path, err) from None
 
 
 def checked_build(what: str, build):

@@ -189,6 +189,13 @@ def _ci_text(ci) -> str:
     return "[n/a]" if ci is None or any(np.isnan(ci)) else f"[{ci[0]:.3g}, {ci[1]:.3g}]"
 
 
+def paired_domination(points: dict, by: str, label: str) -> tuple[np.ndarray, np.ndarray, int]:
+    """Run by run on the paired draws, ``by`` minus ``label``: energy and K h differences, and in how many runs
+    ``by`` dominates (no more of either, less of one)."""
+    de, dk = points[by][2] - points[label][2], points[by][3] - points[label][3]
+    return de, dk, int(np.sum((de <= 0) & (dk <= 0) & ((de < 0) | (dk < 0))))
+
+
 def tradeoff_findings(points: dict, dominated: dict, margins: dict, clipped: dict) -> str:
     """The findings of this sweep, from its own numbers: every dominated point with the paired differences to the
     point nearest in energy that dominates it (t-intervals over the runs, and in how many runs the domination holds
@@ -199,14 +206,13 @@ def tradeoff_findings(points: dict, dominated: dict, margins: dict, clipped: dic
     {label: fraction of heater-steps whose asked input left the range}.
     """
     lines = []
-    for label, (method, _knob, e, kh) in points.items():
+    for label, (method, _knob, _e, _kh) in points.items():
         if label not in dominated:
             if method not in ("robust", "nominal"):
                 lines.append(f"* {label} is dominated by no point of the sweep.")
             continue
         by = dominated[label][0]
-        de, dk = points[by][2] - e, points[by][3] - kh
-        both = int(np.sum((de <= 0) & (dk <= 0) & ((de < 0) | (dk < 0))))
+        de, dk, both = paired_domination(points, by, label)
         lines.append(f"* {label} is dominated by {by}: {by} minus {label} is {de.mean():.3g} kWh {_ci_text(_t_interval(de))} "
                      f"and {dk.mean():.3g} K h {_ci_text(_t_interval(dk))}; dominated run by run in {both} of {de.size} runs.")
     for label, mg in margins.items():
@@ -368,7 +374,7 @@ def exp_building_tradeoff(ctx: Context) -> dict:
         fronts[method] = pts
     dominated, front, margins = dominance_and_margins(points)
     clipped = {}
-    for label, (method, knob, e_runs, kh_runs) in points.items():
+    for label, (method, knob, _e, _kh) in points.items():
         d = docs[label]
         b = d["building"]
         e, kh = b["heating_energy_kwh"], b["comfort_violation_kelvin_hours"]
@@ -394,8 +400,7 @@ def exp_building_tradeoff(ctx: Context) -> dict:
         if label in dominated:
             # the evidence, run by run on the paired draws: dominating minus dominated
             by = dominated[label][0]
-            de, dk = points[by][2] - e_runs, points[by][3] - kh_runs
-            both = int(np.sum((de <= 0) & (dk <= 0) & ((de < 0) | (dk < 0))))
+            de, dk, both = paired_domination(points, by, label)
             common = {"dominated_by": by, "dominated_by_all": ", ".join(dominated[label]), **{
                 k_: v_ for k_, v_ in key.items() if k_ != "dominated_by"}}
             rows.append(row("paired difference in energy, dominating - dominated (kWh)", float(de.mean()), None,

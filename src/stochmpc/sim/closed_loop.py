@@ -88,7 +88,7 @@ class Scenario:
         object.__setattr__(self, "constraints", named_rows(self.constraints, self.system))
         # a (n, 1) column start is the same state; any other shape is refused here, not deep inside a run
         object.__setattr__(self, "x0", as_state("x0", self.x0, self.system.n))
-        check_dimensions(list(self.constraints), self.system, self.noise)
+        check_dimensions(self.constraints, self.system, self.noise)
         if not callable(self.controller_factory):
             raise InputError("controller_factory", "must be a function that returns a fresh controller")
         object.__setattr__(self, "steps", as_int("steps", self.steps, minimum=1, maximum=MAX_STEPS))
@@ -249,7 +249,7 @@ def simulate(scenario: Scenario, seed: np.random.SeedSequence, keep_trajectory: 
         counts["fallback"] += bool(info.fallback)
         counts["infeasible"] += bool(info.infeasible)
         counts["softened"] += bool(getattr(info, "softened", False))
-        x[t + 1] = sc.system.step(x[t], u[t], w[t])
+        x[t + 1] = sc.system.advance(x[t], u[t], w[t])          # (3.1); x, u and w are this loop's own arrays
         if sc.preview is not None:
             x[t + 1] += sc.preview.offset[min(t, sc.preview.length - 1)]
     delta = (sc.preview.deltas(0, sc.steps).T if sc.preview is not None

@@ -124,9 +124,7 @@ def step_statistics(counts_by_step: np.ndarray, runs: int, p: float, first: int 
         earliest on a tie; None when no step is counted) and ``holds`` (see :data:`HOLDS_METHOD`; None when no step is counted).
     """
     counts = np.asarray(counts_by_step, dtype=np.int64)
-    # one interval per distinct count: a fleet's rows x steps hold a handful of distinct counts, mostly 0
-    known = {k: clopper_pearson(k, runs, confidence) for k in np.unique(counts).tolist()}
-    by_step = [list(known[k]) for k in counts.tolist()]
+    by_step = [list(clopper_pearson(k, runs, confidence)) for k in counts.tolist()]      # cached: few distinct k
     counted = counts[first:]
     if counted.size == 0 or runs == 0:
         return {"violation_ci95_by_step": by_step, "worst_step": None, "holds": None}

@@ -413,9 +413,10 @@ class SDPCAgent(RemoteStep):
         if not isinstance(inbox, (list, tuple)):
             raise InputError("inbox", f"robot {self.name!r}: must be a list of Messages (what the others broadcast)")
         for msg in inbox:
-            if not isinstance(msg, tuple) or len(msg) != 5:
-                raise InputError("inbox", f"robot {self.name!r} got {type(msg).__name__}, not a Message")
-            sender, receiver, step, _, values = msg
+            try:                    # free unless it fails: no per-message type check on the hot path
+                sender, receiver, step, _, values = msg
+            except (TypeError, ValueError):
+                raise InputError("inbox", f"robot {self.name!r} got {type(msg).__name__}, not a Message") from None
             if receiver != me or sender == me or step != last or len(values) != size:
                 self._refuse(sender, receiver, step, values)
             arr = getattr(values, "array", None)                 # Numbers: the sender's array, no conversion
